@@ -1,0 +1,156 @@
+"""Read and write diffusers model folders: ``config.json`` + safetensors weights.
+
+Reads ``diffusion_pytorch_model.safetensors``, a variant such as
+``diffusion_pytorch_model.fp16.safetensors``, and sharded checkpoints described by
+``diffusion_pytorch_model.safetensors.index[.variant].json``. Tensors are read lazily, one at a
+time, with numpy (bf16 via ml_dtypes), so no torch is needed to read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+from safetensors import safe_open
+from safetensors.numpy import save_file
+
+WEIGHTS = "diffusion_pytorch_model"
+_VARIANT_RE = re.compile(rf"^{WEIGHTS}\.(?:safetensors\.index\.)?([A-Za-z0-9_]+)\.(?:safetensors|json)$")
+
+
+class CheckpointFormatError(ValueError):
+    """A model folder is missing, incomplete or not in the diffusers safetensors format."""
+
+
+def _variant_name(name: str, variant: str | None) -> str:
+    """diffusers' ``_add_variant``: insert the variant before the last extension."""
+    if not variant:
+        return name
+    parts = name.split(".")
+    return ".".join(parts[:-1] + [variant, parts[-1]])
+
+
+class LazyStateDict(Mapping[str, Any]):
+    """Read-only ``{torch key: np.ndarray}`` over one or more safetensors files."""
+
+    def __init__(self, files: Mapping[str, Path]):
+        self._files = dict(files)  # key -> file
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        path = self._files[key]
+        with safe_open(str(path), framework="np") as f:
+            return f.get_tensor(key)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._files)
+
+    def __len__(self) -> int:
+        return len(self._files)
+
+    @property
+    def files(self) -> list[Path]:
+        return sorted(set(self._files.values()))
+
+
+def _keys_of(path: Path) -> list[str]:
+    try:
+        with safe_open(str(path), framework="np") as f:
+            return list(f.keys())
+    except Exception as e:  # safetensors raises its own error types for corrupt headers
+        raise CheckpointFormatError(f"{path} is not a readable safetensors file: {e}") from None
+
+
+def read_config(folder: str | Path) -> dict:
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointFormatError(f"model folder {folder} does not exist")
+    cfg = folder / "config.json"
+    if not cfg.is_file():
+        raise CheckpointFormatError(f"{folder} has no config.json: not a diffusers model folder")
+    try:
+        return json.loads(cfg.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointFormatError(f"{cfg} is not valid JSON: {e}") from None
+
+
+def find_weights(folder: str | Path, variant: str | None = None) -> LazyStateDict:
+    """Locate the weights of a diffusers model folder and index their tensors.
+
+    With ``variant=None`` the plain files are used; if only one variant exists (e.g. only
+    ``*.fp16.safetensors``), that one. A sharded index must list only existing shard files and
+    each key must be in its shard.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointFormatError(f"model folder {folder} does not exist")
+    candidates = [variant] if variant is not None else [None]
+    if variant is None:
+        plain = [folder / f"{WEIGHTS}.safetensors", folder / f"{WEIGHTS}.safetensors.index.json"]
+        if not any(p.is_file() for p in plain):
+            found = sorted({m.group(1) for p in folder.iterdir() if (m := _VARIANT_RE.match(p.name))})
+            if len(found) == 1:
+                candidates = found
+            elif len(found) > 1:
+                raise CheckpointFormatError(f"{folder} holds several weight variants {found}: choose one")
+    for v in candidates:
+        single = folder / _variant_name(f"{WEIGHTS}.safetensors", v)
+        index = folder / _variant_name(f"{WEIGHTS}.safetensors.index.json", v)
+        if single.is_file():
+            return LazyStateDict({k: single for k in _keys_of(single)})
+        if index.is_file():
+            return _read_index(index)
+    others = sorted(p.name for p in folder.iterdir())
+    hint = " (PyTorch .bin weights are not read: re-save them with safetensors)" if any(
+        n.endswith(".bin") for n in others) else ""
+    raise CheckpointFormatError(
+        f"no {_variant_name(WEIGHTS + '.safetensors', variant)} (or sharded index) in {folder}{hint}; found: {others}")
+
+
+def _read_index(index: Path) -> LazyStateDict:
+    try:
+        weight_map = json.loads(index.read_text())["weight_map"]
+    except (json.JSONDecodeError, KeyError) as e:
+        raise CheckpointFormatError(f"{index} is not a valid safetensors index: {e}") from None
+    files: dict[str, Path] = {}
+    by_shard: dict[str, list[str]] = {}
+    for key, shard in weight_map.items():
+        by_shard.setdefault(shard, []).append(key)
+    for shard, keys in by_shard.items():
+        path = index.parent / shard
+        if not path.is_file():
+            raise CheckpointFormatError(f"shard {shard} listed in {index.name} is missing from {index.parent}")
+        present = set(_keys_of(path))
+        absent = [k for k in keys if k not in present]
+        if absent:
+            raise CheckpointFormatError(f"shard {shard} lacks {len(absent)} key(s) its index lists, e.g. {absent[:3]}")
+        files.update({k: path for k in keys})
+    return LazyStateDict(files)
+
+
+def write_model_folder(folder: str | Path, config: Mapping[str, Any], state: Mapping[str, np.ndarray]) -> Path:
+    """Write ``config.json`` and ``diffusion_pytorch_model.safetensors`` into ``folder``.
+
+    Each file is written to a temporary name and renamed, so an interrupted write never leaves
+    a half-written file under the real name (nor clobbers the old one).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _atomic_write(folder / f"{WEIGHTS}.safetensors", lambda p: save_file(dict(state), p, metadata={"format": "pt"}))
+    _atomic_write(folder / "config.json", lambda p: Path(p).write_text(json.dumps(dict(config), indent=2) + "\n"))
+    return folder
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)

@@ -1,0 +1,239 @@
+"""Typed configs for the SD2 VAE and the Marigold UNet, built from diffusers ``config.json`` dicts.
+
+Every key of a diffusers config is either implemented (stored in a field), pure metadata
+(ignored on purpose, listed in ``_METADATA_KEYS``) or refused: a key or value the Flax modules do
+not implement raises :class:`ConfigError` naming it. Nothing is silently ignored.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+# Keys diffusers writes that do not change the computation.
+_METADATA_KEYS = frozenset({"_class_name", "_diffusers_version", "_name_or_path", "_use_default_values"})
+
+
+class ConfigError(ValueError):
+    """A diffusers config holds an option or value that ssd_jax does not implement."""
+
+
+def _as_tuple(value: Any, n: int, name: str) -> tuple:
+    if isinstance(value, (list, tuple)):
+        if len(value) != n:
+            raise ConfigError(f"{name} has {len(value)} entries, expected one per block ({n})")
+        return tuple(value)
+    return (value,) * n
+
+
+def _parse(cls, raw: Mapping[str, Any], fixed: Mapping[str, tuple], class_name: str, what: str):
+    """Split ``raw`` into dataclass fields; refuse unknown keys and unsupported fixed values.
+
+    ``fixed`` maps option name -> tuple of the values that are implemented (the option has no
+    field of its own because only those values are supported).
+    """
+    if raw.get("_class_name", class_name) != class_name:
+        raise ConfigError(f"{what}: config is for {raw['_class_name']!r}, expected {class_name!r}")
+    field_names = {f.name for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key in _METADATA_KEYS:
+            continue
+        if key in field_names:
+            kwargs[key] = tuple(value) if isinstance(value, list) else value
+        elif key in fixed:
+            if value not in fixed[key]:
+                raise ConfigError(
+                    f"{what} config option {key}={value!r} is not implemented by ssd_jax "
+                    f"(supported: {', '.join(repr(v) for v in fixed[key])})"
+                )
+        else:
+            raise ConfigError(f"{what} config option {key!r} is unknown to ssd_jax")
+    return cls(**kwargs)
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEConfig:
+    """diffusers ``AutoencoderKL`` config (SD2 VAE: widths 128-256-512-512, 4 latent channels)."""
+
+    in_channels: int = 3
+    out_channels: int = 3
+    down_block_types: tuple[str, ...] = ("DownEncoderBlock2D",)
+    up_block_types: tuple[str, ...] = ("UpDecoderBlock2D",)
+    block_out_channels: tuple[int, ...] = (64,)
+    layers_per_block: int = 1
+    latent_channels: int = 4
+    norm_num_groups: int = 32
+    scaling_factor: float = 0.18215
+    use_quant_conv: bool = True
+    use_post_quant_conv: bool = True
+    mid_block_add_attention: bool = True
+    force_upcast: bool = True  # fp16 advice for diffusers; kept for the round trip only
+    sample_size: int | tuple[int, int] = 32  # metadata, kept for the round trip only
+
+    CLASS_NAME = "AutoencoderKL"
+    # Options with no field: only these values are implemented.
+    _FIXED = {
+        "act_fn": ("silu",),
+        "shift_factor": (None,),
+        "latents_mean": (None,),
+        "latents_std": (None,),
+    }
+
+    def __post_init__(self):
+        n = len(self.block_out_channels)
+        if any(t != "DownEncoderBlock2D" for t in self.down_block_types):
+            raise ConfigError(f"VAE down_block_types {self.down_block_types} not implemented (only DownEncoderBlock2D)")
+        if any(t != "UpDecoderBlock2D" for t in self.up_block_types):
+            raise ConfigError(f"VAE up_block_types {self.up_block_types} not implemented (only UpDecoderBlock2D)")
+        if len(self.down_block_types) != n or len(self.up_block_types) != n:
+            raise ConfigError("VAE down/up_block_types must have one entry per block_out_channels")
+        if any(c % self.norm_num_groups for c in self.block_out_channels):
+            raise ConfigError(f"VAE block_out_channels {self.block_out_channels} not divisible by norm_num_groups")
+
+    @classmethod
+    def from_diffusers(cls, raw: Mapping[str, Any]) -> "VAEConfig":
+        return _parse(cls, raw, cls._FIXED, cls.CLASS_NAME, "VAE")
+
+    def to_diffusers(self) -> dict[str, Any]:
+        out = {"_class_name": self.CLASS_NAME, "act_fn": "silu"}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class UNetConfig:
+    """diffusers ``UNet2DConditionModel`` config: the options Stable Diffusion 2 / Marigold use."""
+
+    in_channels: int = 4
+    out_channels: int = 4
+    center_input_sample: bool = False
+    flip_sin_to_cos: bool = True
+    freq_shift: int = 0
+    down_block_types: tuple[str, ...] = (
+        "CrossAttnDownBlock2D",
+        "CrossAttnDownBlock2D",
+        "CrossAttnDownBlock2D",
+        "DownBlock2D",
+    )
+    up_block_types: tuple[str, ...] = ("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D")
+    block_out_channels: tuple[int, ...] = (320, 640, 1280, 1280)
+    layers_per_block: int | tuple[int, ...] = 2
+    downsample_padding: int = 1
+    mid_block_scale_factor: float = 1.0
+    norm_num_groups: int = 32
+    norm_eps: float = 1e-5
+    cross_attention_dim: int | tuple[int, ...] = 1280
+    transformer_layers_per_block: int | tuple[int, ...] = 1
+    attention_head_dim: int | tuple[int, ...] = 8  # diffusers reads this as the number of heads
+    use_linear_projection: bool = False
+    upcast_attention: bool = False
+    resnet_out_scale_factor: float = 1.0
+    conv_in_kernel: int = 3
+    conv_out_kernel: int = 3
+    sample_size: Any = None  # metadata, kept for the round trip only
+
+    CLASS_NAME = "UNet2DConditionModel"
+    _FIXED = {
+        "mid_block_type": ("UNetMidBlock2DCrossAttn",),
+        "only_cross_attention": (False,),
+        "mid_block_only_cross_attention": (None, False),
+        "dropout": (0.0,),  # ssd_jax has no dropout layers
+        "act_fn": ("silu",),
+        "reverse_transformer_layers_per_block": (None,),
+        "encoder_hid_dim": (None,),
+        "encoder_hid_dim_type": (None,),
+        "num_attention_heads": (None,),
+        "dual_cross_attention": (False,),
+        "class_embed_type": (None,),
+        "addition_embed_type": (None,),
+        "addition_time_embed_dim": (None,),
+        "num_class_embeds": (None,),
+        "resnet_time_scale_shift": ("default",),
+        "resnet_skip_time_act": (False,),
+        "time_embedding_type": ("positional",),
+        "time_embedding_dim": (None,),
+        "time_embedding_act_fn": (None,),
+        "timestep_post_act": (None,),
+        "time_cond_proj_dim": (None,),
+        "projection_class_embeddings_input_dim": (None,),
+        "attention_type": ("default",),
+        "class_embeddings_concat": (False,),
+        "cross_attention_norm": (None,),
+        "addition_embed_type_num_heads": (64,),  # unused without addition_embed_type
+    }
+
+    def __post_init__(self):
+        n = len(self.block_out_channels)
+        if len(self.down_block_types) != n or len(self.up_block_types) != n:
+            raise ConfigError("UNet down/up_block_types must have one entry per block_out_channels")
+        for t in self.down_block_types:
+            if t not in ("CrossAttnDownBlock2D", "DownBlock2D"):
+                raise ConfigError(f"UNet down block type {t!r} is not implemented by ssd_jax")
+        for t in self.up_block_types:
+            if t not in ("CrossAttnUpBlock2D", "UpBlock2D"):
+                raise ConfigError(f"UNet up block type {t!r} is not implemented by ssd_jax")
+        for name in ("layers_per_block", "cross_attention_dim", "transformer_layers_per_block", "attention_head_dim"):
+            value = _as_tuple(getattr(self, name), n, name)
+            if any(isinstance(v, (list, tuple)) for v in value):
+                raise ConfigError(f"UNet {name} with nested per-layer values is not implemented by ssd_jax")
+        for c, h in zip(self.block_out_channels, self.heads_per_block):
+            if c % h:
+                raise ConfigError(f"UNet block width {c} is not divisible by its {h} attention heads")
+        if self.conv_in_kernel % 2 == 0 or self.conv_out_kernel % 2 == 0:
+            raise ConfigError("UNet conv_in_kernel / conv_out_kernel must be odd")
+
+    # Per-block views, as diffusers expands them.
+    @property
+    def heads_per_block(self) -> tuple[int, ...]:
+        return _as_tuple(self.attention_head_dim, len(self.block_out_channels), "attention_head_dim")
+
+    @property
+    def layers_per_block_tuple(self) -> tuple[int, ...]:
+        return _as_tuple(self.layers_per_block, len(self.block_out_channels), "layers_per_block")
+
+    @property
+    def cross_attention_dim_tuple(self) -> tuple[int, ...]:
+        return _as_tuple(self.cross_attention_dim, len(self.block_out_channels), "cross_attention_dim")
+
+    @property
+    def transformer_layers_tuple(self) -> tuple[int, ...]:
+        return _as_tuple(self.transformer_layers_per_block, len(self.block_out_channels), "transformer_layers_per_block")
+
+    @classmethod
+    def from_diffusers(cls, raw: Mapping[str, Any]) -> "UNetConfig":
+        return _parse(cls, raw, cls._FIXED, cls.CLASS_NAME, "UNet")
+
+    def to_diffusers(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"_class_name": self.CLASS_NAME, "mid_block_type": "UNetMidBlock2DCrossAttn"}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+
+def config_from_dict(raw: Mapping[str, Any]) -> VAEConfig | UNetConfig:
+    """Typed config for a diffusers model config dict, chosen by its ``_class_name``."""
+    name = raw.get("_class_name")
+    for cls in (VAEConfig, UNetConfig):
+        if name == cls.CLASS_NAME:
+            return cls.from_diffusers(raw)
+    raise ConfigError(f"model class {name!r} is not supported (expected AutoencoderKL or UNet2DConditionModel)")
+
+
+def load_config(path: str | Path) -> VAEConfig | UNetConfig:
+    """Read a diffusers ``config.json`` (or the folder holding one)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no diffusers config at {path}")
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{path} is not valid JSON: {e}") from None
+    return config_from_dict(raw)
