@@ -7,6 +7,7 @@ import math
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .layers import Dtype, dense
 
@@ -19,8 +20,11 @@ def timestep_embedding(timesteps: jax.Array, dim: int, flip_sin_to_cos: bool = T
     [cos, sin] with ``flip_sin_to_cos`` (SD2). Odd ``dim`` is zero-padded at the end.
     """
     half = dim // 2
-    exponent = -math.log(max_period) * jnp.arange(half, dtype=jnp.float32) / (half - freq_shift)
-    args = timesteps.astype(jnp.float32)[:, None] * jnp.exp(exponent)[None, :]
+    # Static frequency table: float32 exponents as torch forms them, exp in float64 rounded once
+    # (at t = 999 an ulp of frequency moves the phase by ~1e-4, so the table must be exact).
+    exponent = (np.float32(-math.log(max_period)) * np.arange(half, dtype=np.float32)) / np.float32(half - freq_shift)
+    freqs = np.exp(exponent.astype(np.float64)).astype(np.float32)
+    args = timesteps.astype(jnp.float32)[:, None] * jnp.asarray(freqs)[None, :]
     sin, cos = jnp.sin(args), jnp.cos(args)
     emb = jnp.concatenate([cos, sin] if flip_sin_to_cos else [sin, cos], axis=-1)
     if dim % 2:
