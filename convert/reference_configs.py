@@ -44,9 +44,9 @@ MARIGOLD_UNET = {
 
 TINY_VAE = {
     "_class_name": "AutoencoderKL",
-    "block_out_channels": [32, 64],
-    "down_block_types": ["DownEncoderBlock2D"] * 2,
-    "up_block_types": ["UpDecoderBlock2D"] * 2,
+    "block_out_channels": [32, 64, 64],
+    "down_block_types": ["DownEncoderBlock2D"] * 3,
+    "up_block_types": ["UpDecoderBlock2D"] * 3,
     "latent_channels": 4,
     "layers_per_block": 1,
     "norm_num_groups": 32,

@@ -91,27 +91,27 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
     """D: latent ``[B, h, w, latent_channels]`` (after post_quant_conv) -> ``[B, 8h, 8w, 3]``.
 
-    ``features`` / ``fuse`` let a subclass inject features at the 5 fusion points (after the
-    mid block and after each up block); plain D leaves them alone.
+    ``fusers``: optional callables ``x -> x``, one per fusion point (after the mid block, then
+    after each up block), through which D_C injects condition features; plain D passes None.
     """
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
 
-    def fuse(self, level: int, x: jax.Array, features) -> jax.Array:
-        return x
-
     @nn.compact
-    def __call__(self, z, features=None):
+    def __call__(self, z, fusers=None):
         cfg = self.config
         widths = tuple(reversed(cfg.block_out_channels))
+        if fusers is not None and len(fusers) != len(widths) + 1:
+            raise ValueError(f"decoder has {len(widths) + 1} fusion points, got {len(fusers)} fusers")
+        fuse = (lambda level, x: fusers[level](x)) if fusers is not None else (lambda level, x: x)
         x = conv(widths[0], 3, dtype=self.dtype, name="conv_in")(z.astype(self.dtype))
         x = VAEMidBlock(widths[0], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype, name="mid_block")(x)
-        x = self.fuse(0, x, features)
+        x = fuse(0, x)
         for i, width in enumerate(widths):
             x = UpDecoderBlock2D(width, cfg.layers_per_block + 1, cfg.norm_num_groups,
                                  add_upsample=i < len(widths) - 1, dtype=self.dtype, name=f"up_blocks.{i}")(x)
-            x = self.fuse(i + 1, x, features)
+            x = fuse(i + 1, x)
         x = GroupNorm(cfg.norm_num_groups, VAE_EPS, self.dtype, name="conv_norm_out")(x, silu=True)
         return conv(cfg.out_channels, 3, dtype=self.dtype, name="conv_out")(x)
 
