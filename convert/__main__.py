@@ -1,0 +1,48 @@
+"""Convert between a diffusers Marigold pipeline folder and an ssd-jax checkpoint.
+
+    python -m convert --src DIR --out CKPT [--text-embedding FILE.npy] [--variant fp16] [--force]
+    python -m convert --export CKPT --out DIR [--force]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from ssd_jax.checkpoint import CheckpointError
+from ssd_jax.configs import ConfigError
+
+from .pipeline_folder import export_pipeline, import_pipeline
+from .safetensors_io import CheckpointFormatError
+from .text_embedding import EmbeddingError
+from .weights import CheckpointMismatchError
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m convert", description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--src", help="diffusers pipeline folder (vae/, unet/, scheduler/, ...)")
+    src.add_argument("--export", metavar="CKPT", help="ssd-jax checkpoint to export as a diffusers-style folder")
+    p.add_argument("--out", required=True, help="checkpoint (with --src) or folder (with --export) to write")
+    p.add_argument("--text-embedding", help="empty-prompt embedding .npy [77, D] when DIR has no text_encoder/")
+    p.add_argument("--variant", help="weights variant to read, e.g. fp16")
+    p.add_argument("--force", action="store_true", help="replace an existing output")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    try:
+        if args.src:
+            out = import_pipeline(args.src, args.out, args.text_embedding, args.variant, args.force)
+            print(f"wrote ssd-jax checkpoint {out}")
+        else:
+            out = export_pipeline(args.export, args.out, args.force)
+            print(f"wrote diffusers-style folder {out}")
+    except (CheckpointFormatError, CheckpointMismatchError, CheckpointError, ConfigError, EmbeddingError,
+            FileExistsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""Write a Marigold-E2E-style diffusers pipeline folder with random weights (no download).
+
+Used by the tests, the README's end-to-end command and the timing benchmarks: ``vae/`` and
+``unet/`` saved by diffusers' ``save_pretrained``, ``scheduler/`` (DDIM, scaled_linear,
+v_prediction), and either a tiny CLIP ``text_encoder/`` + ``tokenizer/`` or a random
+``text_embedding.npy`` ([77, D]).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import reference_configs as rc
+from .torch_models import build_diffusers_model, randomize_vectors_
+
+
+def write_scheduler(folder: Path) -> None:
+    from diffusers import DDIMScheduler
+
+    DDIMScheduler(num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
+                  prediction_type="v_prediction", clip_sample=False, set_alpha_to_one=False, steps_offset=1,
+                  timestep_spacing="trailing").save_pretrained(folder)
+
+
+def write_tiny_clip(folder: Path, hidden: int, seed: int = 0) -> None:
+    """A 2-layer random CLIP text encoder and a minimal CLIP tokenizer (pad token '!', as SD2)."""
+    import torch
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+    vocab = {"!": 0, "a</w>": 1, "b</w>": 2, "<|startoftext|>": 3, "<|endoftext|>": 4}
+    tmp = folder / "_vocab"
+    tmp.mkdir(parents=True, exist_ok=True)
+    (tmp / "vocab.json").write_text(json.dumps(vocab))
+    (tmp / "merges.txt").write_text("#version: 0.2\n")
+    CLIPTokenizer(str(tmp / "vocab.json"), str(tmp / "merges.txt"), pad_token="!",
+                  model_max_length=77).save_pretrained(folder / "tokenizer")
+    for f in tmp.iterdir():
+        f.unlink()
+    tmp.rmdir()
+    torch.manual_seed(seed)
+    cfg = CLIPTextConfig(vocab_size=len(vocab), hidden_size=hidden, intermediate_size=2 * hidden, num_attention_heads=4,
+                         num_hidden_layers=2, max_position_embeddings=77, bos_token_id=3, eos_token_id=4, pad_token_id=0)
+    CLIPTextModel(cfg).eval().save_pretrained(folder / "text_encoder")
+
+
+def make_random_pipeline(folder: str | Path, tiny: bool = True, text_encoder: bool = True,
+                         conditional_decoder: bool = False, seed: int = 0) -> Path:
+    """Write the folder and return it. ``conditional_decoder=True`` adds a torch reference D_C
+    with random (non-zero) fusion weights; ``text_encoder=False`` writes ``text_embedding.npy``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    vae_cfg, unet_cfg = (rc.TINY_VAE, rc.TINY_UNET) if tiny else (rc.SD2_VAE, rc.MARIGOLD_UNET)
+    for sub, cfg, s in (("vae", vae_cfg, seed), ("unet", unet_cfg, seed + 1)):
+        model = build_diffusers_model(cfg, seed=s)
+        model.save_pretrained(folder / sub)
+        del model
+        gc.collect()
+    write_scheduler(folder / "scheduler")
+    dim = unet_cfg["cross_attention_dim"]
+    if text_encoder:
+        write_tiny_clip(folder, dim, seed)
+    else:
+        emb = np.random.default_rng(seed).standard_normal((77, dim)).astype(np.float32)
+        np.save(folder / "text_embedding.npy", emb)
+    if conditional_decoder:
+        import torch
+
+        from .torch_conditional_decoder import TorchConditionalDecoder
+
+        torch.manual_seed(seed + 2)
+        dc = TorchConditionalDecoder(vae_cfg).eval()
+        randomize_vectors_(dc, seed + 2)
+        with torch.no_grad():
+            for f in dc.fusion:
+                f.weight.normal_(0, 0.05)
+                f.bias.normal_(0, 0.05)
+            dc.condition_encoder.conv_in.weight[:, 3].normal_(0, 0.1)
+        dc.save_pretrained(folder / "conditional_decoder")
+    return folder

@@ -1,0 +1,128 @@
+"""Marigold-E2E / Marigold-SSD diffusers pipeline folder <-> ssd-jax inference checkpoint.
+
+Folder layout: ``vae/`` (AutoencoderKL), ``unet/`` (UNet2DConditionModel), ``scheduler/``
+(``scheduler_config.json``), optionally ``text_encoder/`` + ``tokenizer/`` (CLIP) and
+``conditional_decoder/`` (the torch reference D_C). Without ``conditional_decoder/``, D_C is
+initialised from the VAE (at init it equals the VAE decoder).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+
+import numpy as np
+from flax import traverse_util
+
+from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
+from ssd_jax.conditional_decoder import ConditionalDecoder, conditional_decoder_from_vae
+from ssd_jax.configs import VAEConfig
+from ssd_jax.scheduler import SchedulerConfig
+
+from .diffusers_models import load_model, save_model
+from .safetensors_io import CheckpointFormatError, find_weights, read_config, write_model_folder
+from .text_embedding import EmbeddingError, check_embedding, empty_prompt_embedding, load_embedding_file
+from .weights import flax_to_torch, torch_to_flax
+
+log = logging.getLogger(__name__)
+DC_CLASS = "ConditionalDecoder"
+
+
+def conditional_decoder_shapes(config: VAEConfig) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    dc = ConditionalDecoder(config)
+    f = 2 ** (len(config.block_out_channels) - 1)
+    z = jnp.zeros((1, 2, 2, config.latent_channels))
+    c = jnp.zeros((1, 2 * f, 2 * f, 4))
+    return jax.eval_shape(lambda: dc.init(jax.random.PRNGKey(0), z, c))["params"]
+
+
+def load_conditional_decoder(folder: Path, vae_config: VAEConfig) -> dict:
+    raw = read_config(folder)
+    if raw.get("_class_name") != DC_CLASS:
+        raise CheckpointFormatError(f"{folder}/config.json is for {raw.get('_class_name')!r}, expected {DC_CLASS!r}")
+    dc_vae = VAEConfig.from_diffusers(raw["vae"])
+    if dc_vae.block_out_channels != vae_config.block_out_channels or dc_vae.latent_channels != vae_config.latent_channels:
+        raise CheckpointFormatError(f"{folder}: conditional decoder built for VAE widths {dc_vae.block_out_channels}, "
+                                    f"the pipeline's VAE has {vae_config.block_out_channels}")
+    state = find_weights(folder)
+    return torch_to_flax(state, conditional_decoder_shapes(dc_vae), what=f"conditional decoder {folder}",
+                         loader=state.__getitem__)
+
+
+def import_pipeline(src: str | Path, out: str | Path, text_embedding: str | Path | None = None,
+                    variant: str | None = None, overwrite: bool = False) -> Path:
+    """Convert a diffusers pipeline folder into an ssd-jax checkpoint at ``out``."""
+    src = Path(src)
+    if not src.is_dir():
+        raise CheckpointFormatError(f"pipeline folder {src} does not exist")
+    for sub in ("vae", "unet"):
+        if not (src / sub).is_dir():
+            raise CheckpointFormatError(f"{src} has no {sub}/ folder: not a Marigold diffusers pipeline folder")
+    if Path(out).exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass --force to replace it")
+    sched_file = src / "scheduler" / "scheduler_config.json"
+    if not sched_file.is_file():
+        raise CheckpointFormatError(f"{sched_file} is missing: the single step needs the scheduler's alpha_bar")
+    scheduler = SchedulerConfig.from_diffusers(json.loads(sched_file.read_text()))
+    vae_cfg, vae = load_model(src / "vae", variant)
+    unet_cfg, unet = load_model(src / "unet", variant)
+    config = SSDConfig(vae_cfg, unet_cfg, scheduler)
+    dim = config.text_embedding_dim
+    if text_embedding is not None:
+        emb = load_embedding_file(text_embedding, dim)
+    elif (src / "text_encoder").is_dir() and (src / "tokenizer").is_dir():
+        emb = empty_prompt_embedding(src)
+        check_embedding(emb, dim, f"{src}/text_encoder")
+    else:
+        raise EmbeddingError(f"{src} has no text_encoder/ + tokenizer/ to compute the empty-prompt embedding: "
+                             "pass --text-embedding FILE.npy ([77, D])")
+    if (src / "conditional_decoder").is_dir():
+        dc = load_conditional_decoder(src / "conditional_decoder", vae_cfg)
+        log.info("conditional decoder ported from %s", src / "conditional_decoder")
+    else:
+        dc = conditional_decoder_from_vae(vae, vae_cfg)
+        log.info("no conditional_decoder/: D_C initialised from the VAE (equals D until fine-tuned)")
+    params = {"vae_encoder": {"encoder": vae["encoder"], **({"quant_conv": vae["quant_conv"]} if "quant_conv" in vae else {})},
+              "unet": unet, "conditional_decoder": dc, "text_embedding": emb}
+    return save_checkpoint(out, params, config, overwrite=overwrite)
+
+
+def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = False) -> Path:
+    """ssd-jax checkpoint -> diffusers-style folder (vae/, unet/, scheduler/, conditional_decoder/
+    in the torch reference format, text_embedding.npy)."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it")
+    params, config = load_checkpoint(checkpoint)
+    dc = params["conditional_decoder"]
+    vae = {"encoder": params["vae_encoder"]["encoder"], "decoder": dc["decoder"]}
+    for k in ("quant_conv",):
+        if k in params["vae_encoder"]:
+            vae[k] = params["vae_encoder"][k]
+    if "post_quant_conv" in dc:
+        vae["post_quant_conv"] = dc["post_quant_conv"]
+    tmp = out.with_name(out.name + ".partial")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    save_model(tmp / "vae", config.vae, vae)
+    save_model(tmp / "unet", config.unet, params["unet"])
+    (tmp / "scheduler").mkdir(parents=True)
+    (tmp / "scheduler" / "scheduler_config.json").write_text(json.dumps(
+        {"_class_name": "DDIMScheduler", **config.scheduler.to_dict()}, indent=2))
+    write_model_folder(tmp / "conditional_decoder",
+                       {"_class_name": DC_CLASS, "vae": config.vae.to_diffusers(), "condition_channels": 4},
+                       flax_to_torch(dc))
+    np.save(tmp / "text_embedding.npy", np.asarray(params["text_embedding"], np.float32))
+    (tmp / "model_index.json").write_text(json.dumps({
+        "_class_name": "MarigoldSSDPipeline", "vae": ["diffusers", "AutoencoderKL"],
+        "unet": ["diffusers", "UNet2DConditionModel"], "scheduler": ["diffusers", "DDIMScheduler"],
+        "conditional_decoder": ["ssd_jax", DC_CLASS]}, indent=2))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return out

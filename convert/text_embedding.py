@@ -1,0 +1,49 @@
+"""The empty-prompt CLIP embedding ``[77, D]`` Marigold-E2E was trained with."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+class EmbeddingError(ValueError):
+    pass
+
+
+def empty_prompt_embedding(pipeline_dir: str | Path) -> np.ndarray:
+    """Tokenise "" padded to the tokenizer's max length (77), run the CLIP text encoder: ``[77, D]``."""
+    import torch
+    from transformers import CLIPTextModel, CLIPTokenizer
+
+    d = Path(pipeline_dir)
+    tokenizer = CLIPTokenizer.from_pretrained(d / "tokenizer")
+    encoder = CLIPTextModel.from_pretrained(d / "text_encoder", torch_dtype=torch.float32).eval()
+    tokens = tokenizer("", padding="max_length", max_length=tokenizer.model_max_length, truncation=True,
+                       return_tensors="pt")
+    with torch.no_grad():
+        emb = encoder(tokens.input_ids)[0]
+    return emb[0].float().numpy()
+
+
+def load_embedding_file(path: str | Path, dim: int) -> np.ndarray:
+    """``.npy`` of shape ``[77, D]`` or ``[1, 77, D]`` -> float32 ``[77, D]``, D checked."""
+    path = Path(path)
+    if not path.is_file():
+        raise EmbeddingError(f"text embedding file {path} does not exist")
+    emb = np.load(path)
+    if emb.ndim == 3 and emb.shape[0] == 1:
+        emb = emb[0]
+    check_embedding(emb, dim, str(path))
+    return emb.astype(np.float32)
+
+
+def check_embedding(emb: np.ndarray, dim: int, what: str) -> None:
+    if emb.ndim != 2 or emb.shape[1] != dim:
+        raise EmbeddingError(f"{what}: text embedding must be [77, {dim}] or [1, 77, {dim}] "
+                             f"(the UNet's cross_attention_dim), got {list(emb.shape)}")
+    if emb.shape[0] != 77:
+        raise EmbeddingError(f"{what}: Marigold-E2E uses the 77-token (padded) empty-prompt embedding, got "
+                             f"{emb.shape[0]} tokens")
+    if not np.all(np.isfinite(emb)):
+        raise EmbeddingError(f"{what}: text embedding contains NaN or inf")

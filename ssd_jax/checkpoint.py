@@ -1,0 +1,118 @@
+"""The inference checkpoint: one Orbax checkpoint holding params, configs, the empty-prompt
+embedding and the scheduler constants.
+
+Layout (an Orbax composite checkpoint directory):
+- ``params``: ``{"vae_encoder": {encoder, quant_conv}, "unet": ..., "conditional_decoder": ...,
+  "text_embedding": [77, D]}`` float32;
+- ``meta`` (JSON): ``{"format": "ssd-jax", "version": 1, "config": SSDConfig.to_dict()}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax
+import numpy as np
+
+from .configs import ConfigError, UNetConfig, VAEConfig
+from .scheduler import SchedulerConfig
+
+FORMAT, VERSION = "ssd-jax", 1
+PARAM_GROUPS = ("vae_encoder", "unet", "conditional_decoder", "text_embedding")
+
+
+class CheckpointError(ValueError):
+    """A path is not an ssd-jax checkpoint, or is incomplete."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SSDConfig:
+    """Everything besides the params that defines a Marigold-SSD model."""
+
+    vae: VAEConfig
+    unet: UNetConfig
+    scheduler: SchedulerConfig = SchedulerConfig()
+    timestep: int = 999
+
+    def __post_init__(self):
+        if self.unet.in_channels != 2 * self.vae.latent_channels:
+            raise ConfigError(f"UNet in_channels={self.unet.in_channels} but Marigold feeds concat(image latent, "
+                              f"depth latent) = {2 * self.vae.latent_channels} channels")
+        if self.unet.out_channels != self.vae.latent_channels:
+            raise ConfigError(f"UNet out_channels={self.unet.out_channels} != VAE latent_channels={self.vae.latent_channels}")
+        self.scheduler.alpha_bar(self.timestep)  # range check
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"vae": self.vae.to_diffusers(), "unet": self.unet.to_diffusers(),
+                "scheduler": self.scheduler.to_dict(), "timestep": self.timestep}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "SSDConfig":
+        return cls(VAEConfig.from_diffusers(d["vae"]), UNetConfig.from_diffusers(d["unet"]),
+                   SchedulerConfig.from_diffusers(d["scheduler"]), int(d["timestep"]))
+
+    @property
+    def text_embedding_dim(self) -> int:
+        return self.unet.cross_attention_dim_tuple[0]
+
+
+def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwrite: bool = False) -> Path:
+    """Write an inference checkpoint. Refuses to replace an existing path unless ``overwrite``.
+
+    Orbax writes to a temporary directory and renames it when complete, so an interrupted save
+    never leaves a checkpoint that loads.
+    """
+    import orbax.checkpoint as ocp
+
+    path = Path(path).resolve()
+    missing = [g for g in PARAM_GROUPS if g not in params]
+    if missing:
+        raise CheckpointError(f"params lack the group(s) {missing}")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
+    tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in PARAM_GROUPS})
+    meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict()}
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
+        ckpt.save(path, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)),
+                  force=overwrite)
+    return path
+
+
+def read_meta(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    meta_file = path / "meta" / "metadata"
+    if not path.is_dir() or not (path / "params").is_dir() or not meta_file.is_file():
+        hint = ""
+        if path.is_dir() and (path / "unet").is_dir():
+            hint = " (it looks like a diffusers folder: convert it first with `python -m convert --src DIR --out CKPT`)"
+        raise CheckpointError(f"{path} is not an ssd-jax checkpoint{hint}")
+    try:
+        meta = json.loads(meta_file.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{meta_file} is corrupt: {e}") from None
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is a checkpoint of format {meta.get('format')!r}, not {FORMAT!r}")
+    if meta.get("version") != VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {meta.get('version')}, this ssd-jax reads {VERSION}")
+    return meta
+
+
+def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
+    """``(params, config)``; params as numpy float32 arrays."""
+    import orbax.checkpoint as ocp
+
+    path = Path(path).resolve()
+    meta = read_meta(path)
+    config = SSDConfig.from_dict(meta["config"])
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
+        restored = ckpt.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
+    params = restored["params"]
+    missing = [g for g in PARAM_GROUPS if g not in params]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} lacks the param group(s) {missing}")
+    return dict(params), config
