@@ -81,3 +81,44 @@ def make_random_pipeline(folder: str | Path, tiny: bool = True, text_encoder: bo
             dc.condition_encoder.conv_in.weight[:, 3].normal_(0, 0.1)
         dc.save_pretrained(folder / "conditional_decoder")
     return folder
+
+
+def write_demo_inputs(folder: Path, h: int = 240, w: int = 320, n_points: int = 500, seed: int = 0) -> None:
+    """A smooth synthetic RGB image and a sparse depth map of ``n_points`` points (metres):
+    ``folder/image.png`` and ``folder/sparse.npy``, for trying the CLIs without any download."""
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    depth = 2.0 + 6.0 * yy / h + 1.5 * np.sin(xx / 25.0)  # a tilted, rippled floor
+    shade = (np.stack([np.sin(xx / 17.0), np.cos(yy / 11.0), np.sin((xx + yy) / 23.0)], -1) + 1) / 2
+    rgb = (255 * shade / (1 + 0.1 * depth[..., None])).astype(np.uint8)
+    folder.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(rgb).save(folder / "image.png")
+    idx = rng.choice(h * w, n_points, replace=False)
+    sparse = np.zeros(h * w, np.float32)
+    sparse[idx] = depth.reshape(-1)[idx]
+    np.save(folder / "sparse.npy", sparse.reshape(h, w))
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m convert.make_random", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, type=Path, help="pipeline folder to write")
+    p.add_argument("--tiny", action="store_true", help="tiny configs instead of the full SD2 VAE + Marigold UNet")
+    p.add_argument("--text-encoder", action="store_true",
+                   help="write a tiny random CLIP text_encoder/ + tokenizer/ (else text_embedding.npy)")
+    p.add_argument("--conditional-decoder", action="store_true", help="also write a random torch D_C")
+    args = p.parse_args(argv)
+    if args.out.exists() and any(args.out.iterdir()):
+        raise SystemExit(f"error: {args.out} exists and is not empty")
+    make_random_pipeline(args.out, tiny=args.tiny, text_encoder=args.text_encoder,
+                         conditional_decoder=args.conditional_decoder)
+    write_demo_inputs(args.out / "demo")
+    print(f"wrote random-weight pipeline folder {args.out} and demo inputs {args.out / 'demo'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,176 @@
+"""`python -m convert` then `python -m ssd_jax.infer` end to end, the reverse export, and errors."""
+
+import json
+import logging
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from convert.__main__ import main as convert_main
+from convert.make_random import make_random_pipeline
+from convert.text_embedding import empty_prompt_embedding
+from ssd_jax.checkpoint import CheckpointError, load_checkpoint
+from ssd_jax.infer import main as infer_main
+from ssd_jax.pipeline import InputError, Pipeline
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    make_random_pipeline(d / "src", tiny=True, conditional_decoder=True)
+    assert convert_main(["--src", str(d / "src"), "--out", str(d / "ckpt")]) == 0
+    rng = np.random.default_rng(0)
+    (d / "imgs").mkdir()
+    (d / "sparse").mkdir()
+    for name, (h, w) in {"a": (30, 45), "b": (37, 29)}.items():
+        Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(d / "imgs" / f"{name}.png")
+        sp = np.where(rng.uniform(size=(h, w)) < 0.08, rng.uniform(1, 8, (h, w)), 0).astype(np.float32)
+        np.save(d / "sparse" / f"{name}.npy", sp)
+    return d
+
+
+def test_convert_then_infer_end_to_end_repeatable(setup, tmp_path):
+    d = setup
+    cmd = [sys.executable, "-m", "ssd_jax.infer", "--checkpoint", str(d / "ckpt"), "--image", str(d / "imgs" / "a.png"),
+           "--sparse", str(d / "sparse" / "a.npy"), "--processing-resolution", "64"]
+    for i in range(2):
+        r = subprocess.run(cmd + ["--out", str(tmp_path / f"run{i}.npy"), "--vis", str(tmp_path / f"run{i}.png")],
+                           capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    a, b = np.load(tmp_path / "run0.npy"), np.load(tmp_path / "run1.npy")
+    assert a.shape == (30, 45) and a.dtype == np.float32 and np.all(np.isfinite(a))
+    np.testing.assert_array_equal(a, b)
+    vis = np.asarray(Image.open(tmp_path / "run0.png"))
+    assert vis.shape == (30, 45, 3) and vis.dtype == np.uint8
+
+
+def test_infer_folder_mode(setup, tmp_path):
+    d = setup
+    assert infer_main(["--checkpoint", str(d / "ckpt"), "--image", str(d / "imgs"), "--sparse", str(d / "sparse"),
+                       "--out", str(tmp_path / "out"), "--vis", str(tmp_path / "vis"), "--processing-resolution", "32"]) == 0
+    assert np.load(tmp_path / "out" / "b.npy").shape == (37, 29)
+    assert (tmp_path / "vis" / "a.png").is_file()
+
+
+def test_embedding_is_the_padded_77_token_clip_output(setup):
+    params, config = load_checkpoint(setup / "ckpt")
+    emb = np.asarray(params["text_embedding"])
+    assert emb.shape == (77, config.text_embedding_dim)
+    np.testing.assert_array_equal(emb, empty_prompt_embedding(setup / "src"))
+    # The tokens past the 2-token prompt are padding, and they differ from the EOS position.
+    assert np.abs(emb[2:] - emb[1]).max() > 0
+
+
+def test_conditional_decoder_is_ported_not_reinitialised(setup):
+    params, _ = load_checkpoint(setup / "ckpt")
+    assert np.abs(np.asarray(params["conditional_decoder"]["fusion.0"]["kernel"])).max() > 0
+
+
+def test_export_then_import_round_trip(setup, tmp_path):
+    assert convert_main(["--export", str(setup / "ckpt"), "--out", str(tmp_path / "exported")]) == 0
+    for sub in ("vae", "unet", "scheduler", "conditional_decoder"):
+        assert (tmp_path / "exported" / sub).is_dir()
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+
+    AutoencoderKL.from_pretrained(tmp_path / "exported" / "vae")
+    UNet2DConditionModel.from_pretrained(tmp_path / "exported" / "unet")
+    assert convert_main(["--src", str(tmp_path / "exported"), "--out", str(tmp_path / "ckpt2"), "--text-embedding",
+                         str(tmp_path / "exported" / "text_embedding.npy")]) == 0
+    p1, c1 = load_checkpoint(setup / "ckpt")
+    p2, c2 = load_checkpoint(tmp_path / "ckpt2")
+    assert c1 == c2
+    import jax
+
+    for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert jax.tree_util.tree_structure(p1) == jax.tree_util.tree_structure(p2)
+
+
+def test_converter_errors(setup, tmp_path, capsys):
+    assert convert_main(["--src", str(tmp_path / "nope"), "--out", str(tmp_path / "c")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    # No text encoder and no --text-embedding.
+    src = tmp_path / "src"
+    make_random_pipeline(src, tiny=True, text_encoder=False)
+    assert convert_main(["--src", str(src), "--out", str(tmp_path / "c")]) == 2
+    assert "--text-embedding" in capsys.readouterr().err
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.zeros((77, 16), np.float32))
+    assert convert_main(["--src", str(src), "--out", str(tmp_path / "c"), "--text-embedding", str(bad)]) == 2
+    assert "[77, 32]" in capsys.readouterr().err
+    ok = ["--src", str(src), "--out", str(tmp_path / "c"), "--text-embedding", str(src / "text_embedding.npy")]
+    assert convert_main(ok) == 0
+    assert convert_main(ok) == 2  # refuses to overwrite what a user saved
+    assert "exists" in capsys.readouterr().err
+    assert convert_main(ok + ["--force"]) == 0
+
+
+def test_missing_or_foreign_checkpoint(setup, tmp_path):
+    with pytest.raises(CheckpointError, match="does not exist"):
+        Pipeline.from_checkpoint(tmp_path / "nope")
+    with pytest.raises(CheckpointError, match="diffusers folder: convert it first"):
+        Pipeline.from_checkpoint(setup / "src")
+    (tmp_path / "other" / "params").mkdir(parents=True)
+    (tmp_path / "other" / "meta").mkdir()
+    (tmp_path / "other" / "meta" / "metadata").write_text(json.dumps({"format": "someone-else"}))
+    with pytest.raises(CheckpointError, match="someone-else"):
+        Pipeline.from_checkpoint(tmp_path / "other")
+    assert infer_main(["--checkpoint", str(tmp_path / "nope"), "--image", "x.png", "--sparse", "x.npy",
+                       "--out", str(tmp_path / "o.npy")]) == 2
+
+
+@pytest.fixture(scope="module")
+def pipe(setup):
+    return Pipeline.from_checkpoint(setup / "ckpt", processing_resolution=32)
+
+
+def _sparse(h, w, density=0.1, seed=1):
+    rng = np.random.default_rng(seed)
+    return np.where(rng.uniform(size=(h, w)) < density, rng.uniform(1, 8, (h, w)), 0).astype(np.float32)
+
+
+def test_bad_inputs_named(pipe):
+    img = np.zeros((20, 30, 3), np.uint8)
+    with pytest.raises(InputError, match="sparse depth is 20x31 but the image is 20x30"):
+        pipe(img, np.zeros((20, 31), np.float32))
+    with pytest.raises(InputError, match="0 valid point"):
+        pipe(img, np.zeros((20, 30), np.float32))
+    one = np.zeros((20, 30), np.float32)
+    one[3, 4] = 2.0
+    with pytest.raises(InputError, match="1 valid point"):
+        pipe(img, one)
+    with pytest.raises(InputError, match="all were NaN/inf/negative"):
+        pipe(img, np.full((20, 30), np.nan, np.float32))
+    with pytest.raises(InputError, match="shape"):
+        pipe(np.zeros((20, 30, 5), np.uint8), _sparse(20, 30))
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        pipe(np.full((20, 30, 3), 3.0, np.float32), _sparse(20, 30))
+
+
+def test_nan_inf_negative_are_missing_with_a_warning(pipe, caplog):
+    sp = _sparse(20, 30)
+    clean = pipe(np.zeros((20, 30, 3), np.uint8), sp)
+    dirty = sp.copy()
+    zeros = np.argwhere(sp == 0)[:4]
+    for (y, x), v in zip(zeros, [np.nan, np.inf, -3.0, -np.inf]):
+        dirty[y, x] = v
+    with caplog.at_level(logging.WARNING):
+        out = pipe(np.zeros((20, 30, 3), np.uint8), dirty)
+    assert "3 NaN/inf and 1 negative" in caplog.text
+    np.testing.assert_array_equal(out, clean)
+
+
+def test_grayscale_rgba_and_odd_sizes(pipe):
+    rng = np.random.default_rng(2)
+    rgb = rng.integers(0, 256, (21, 35, 3), dtype=np.uint8)
+    sp = _sparse(21, 35)
+    base = pipe(rgb, sp)
+    assert base.shape == (21, 35)  # not a multiple of 8: padded inside, cropped back
+    rgba = np.concatenate([rgb, np.full((21, 35, 1), 7, np.uint8)], -1)
+    np.testing.assert_array_equal(pipe(rgba, sp), base)
+    gray = rgb[..., 0]
+    np.testing.assert_array_equal(pipe(gray, sp), pipe(np.repeat(gray[..., None], 3, -1), sp))
+    np.testing.assert_allclose(pipe(rgb.astype(np.float32) / 255, sp), base, atol=1e-4)
