@@ -43,4 +43,5 @@ def to_nhwc(x: torch.Tensor) -> np.ndarray:
 
 
 def state_dict_numpy(module: torch.nn.Module) -> dict[str, np.ndarray]:
-    return {k: v.detach().cpu().float().numpy() for k, v in module.state_dict().items()}
+    """Copies (``Tensor.numpy()`` shares memory: an in-place torch update would change them)."""
+    return {k: v.detach().cpu().float().numpy().copy() for k, v in module.state_dict().items()}

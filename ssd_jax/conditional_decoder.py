@@ -47,6 +47,7 @@ class ConditionEncoder(nn.Module):
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, cond: jax.Array) -> list[jax.Array]:
@@ -56,14 +57,14 @@ class ConditionEncoder(nn.Module):
         by_level = {}
         for i, width in enumerate(widths):
             block = DownEncoderBlock2D(width, cfg.layers_per_block, cfg.norm_num_groups, add_downsample=False,
-                                       dtype=self.dtype, name=f"down_blocks.{i}")
+                                       dtype=self.dtype, remat=self.remat, name=f"down_blocks.{i}")
             x = block(x)
             by_level[len(widths) - i] = x
             if i >= 1:
                 # Named as diffusers would name the downsampler of block i.
                 x = Downsample2D(width, padding=0, dtype=self.dtype, name=f"down_blocks.{i}.downsamplers.0")(x)
         by_level[0] = VAEMidBlock(widths[-1], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype,
-                                  name="mid_block")(x)
+                                  self.remat, name="mid_block")(x)
         return [by_level[k] for k in range(len(widths) + 1)]
 
 
@@ -75,6 +76,7 @@ class ConditionalDecoder(nn.Module):
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, z: jax.Array, cond: jax.Array) -> jax.Array:
@@ -86,7 +88,7 @@ class ConditionalDecoder(nn.Module):
         if tuple(cond.shape) != want:
             raise ValueError(f"condition must be {list(want)} for a latent of shape {tuple(z.shape)}, "
                              f"got {tuple(cond.shape)}")
-        features = ConditionEncoder(cfg, self.dtype, name="condition_encoder")(cond)
+        features = ConditionEncoder(cfg, self.dtype, self.remat, name="condition_encoder")(cond)
         fusers = []
         for level, feat in enumerate(features):
             fusion = nn.Conv(feat.shape[-1], (1, 1), dtype=self.dtype, param_dtype=jnp.float32,
@@ -95,7 +97,7 @@ class ConditionalDecoder(nn.Module):
             fusers.append(_Fuser(fusion, feat))
         if cfg.use_post_quant_conv:
             z = conv(cfg.latent_channels, 1, dtype=self.dtype, name="post_quant_conv")(z.astype(self.dtype))
-        return Decoder(cfg, self.dtype, name="decoder")(z, fusers)
+        return Decoder(cfg, self.dtype, self.remat, name="decoder")(z, fusers)
 
 
 class _Fuser:

@@ -54,6 +54,11 @@ class GroupNorm(nn.Module):
         return y.astype(self.dtype)
 
 
+def remat_if(cls, flag: bool):
+    """``nn.remat(cls)`` (recompute the block's activations in the backward pass) when ``flag``."""
+    return nn.remat(cls) if flag else cls
+
+
 def conv(features: int, kernel: int = 3, stride: int = 1, padding: int | str | None = None,
          dtype: Dtype = jnp.float32, name: str | None = None) -> nn.Conv:
     """A torch-style Conv2d (symmetric zero padding ``kernel // 2`` unless given)."""

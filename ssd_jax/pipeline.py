@@ -45,12 +45,13 @@ class InputError(ValueError):
 class SSDModel:
     """The three networks and the single-step constants; methods are pure functions of params."""
 
-    def __init__(self, config: SSDConfig, dtype: Any = jnp.float32):
+    def __init__(self, config: SSDConfig, dtype: Any = jnp.float32, remat: bool = False):
+        """``remat``: rematerialise UNet and D_C blocks in the backward pass (training memory)."""
         self.config = config
         self.dtype = jnp.dtype(dtype)
         self.vae = AutoencoderKL(config.vae, self.dtype)
-        self.unet = UNet2DConditionModel(config.unet, self.dtype)
-        self.decoder = ConditionalDecoder(config.vae, self.dtype)
+        self.unet = UNet2DConditionModel(config.unet, self.dtype, remat)
+        self.decoder = ConditionalDecoder(config.vae, self.dtype, remat)
         self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
         self.scaling = config.vae.scaling_factor
 

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from .attention import Transformer2DModel
 from .configs import UNetConfig
 from .embeddings import TimestepEmbedding, timestep_embedding
-from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv
+from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv, remat_if
 
 
 class DownBlock(nn.Module):
@@ -34,15 +34,16 @@ class DownBlock(nn.Module):
     use_linear_projection: bool
     output_scale_factor: float = 1.0
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x, temb, context):
         skips = []
         for j in range(self.num_layers):
-            x = ResnetBlock2D(self.out_channels, self.groups, self.eps, self.output_scale_factor,
+            x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, self.eps, self.output_scale_factor,
                               self.dtype, name=f"resnets.{j}")(x, temb)
             if self.heads is not None:
-                x = Transformer2DModel(self.heads, self.out_channels // self.heads, self.transformer_layers,
+                x = remat_if(Transformer2DModel, self.remat)(self.heads, self.out_channels // self.heads, self.transformer_layers,
                                        self.groups, self.use_linear_projection, self.dtype,
                                        name=f"attentions.{j}")(x, context)
             skips.append(x)
@@ -65,16 +66,17 @@ class UpBlock(nn.Module):
     use_linear_projection: bool
     output_scale_factor: float = 1.0
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x, skips: Sequence[jax.Array], temb, context, upsample_size=None):
         skips = list(skips)
         for j in range(self.num_layers):
             x = jnp.concatenate([x, skips.pop().astype(x.dtype)], axis=-1)
-            x = ResnetBlock2D(self.out_channels, self.groups, self.eps, self.output_scale_factor,
+            x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, self.eps, self.output_scale_factor,
                               self.dtype, name=f"resnets.{j}")(x, temb)
             if self.heads is not None:
-                x = Transformer2DModel(self.heads, self.out_channels // self.heads, self.transformer_layers,
+                x = remat_if(Transformer2DModel, self.remat)(self.heads, self.out_channels // self.heads, self.transformer_layers,
                                        self.groups, self.use_linear_projection, self.dtype,
                                        name=f"attentions.{j}")(x, context)
         if self.add_upsample:
@@ -93,18 +95,20 @@ class MidBlockCrossAttn(nn.Module):
     use_linear_projection: bool
     output_scale_factor: float = 1.0
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x, temb, context):
-        x = ResnetBlock2D(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.0")(x, temb)
-        x = Transformer2DModel(self.heads, self.channels // self.heads, self.transformer_layers, self.groups,
+        x = remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.0")(x, temb)
+        x = remat_if(Transformer2DModel, self.remat)(self.heads, self.channels // self.heads, self.transformer_layers, self.groups,
                                self.use_linear_projection, self.dtype, name="attentions.0")(x, context)
-        return ResnetBlock2D(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.1")(x, temb)
+        return remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.1")(x, temb)
 
 
 class UNet2DConditionModel(nn.Module):
     config: UNetConfig
     dtype: Dtype = jnp.float32
+    remat: bool = False  # rematerialise each resnet / transformer block in the backward pass
 
     @nn.compact
     def __call__(self, sample: jax.Array, timesteps: jax.Array, encoder_hidden_states: jax.Array) -> jax.Array:
@@ -139,11 +143,11 @@ class UNet2DConditionModel(nn.Module):
                 widths[i], layers[i], heads[i] if block_type == "CrossAttnDownBlock2D" else None, t_layers[i],
                 groups, eps, add_downsample=i < n_blocks - 1, downsample_padding=cfg.downsample_padding,
                 use_linear_projection=cfg.use_linear_projection, output_scale_factor=cfg.resnet_out_scale_factor,
-                dtype=self.dtype, name=f"down_blocks.{i}")(x, temb, context)
+                dtype=self.dtype, remat=self.remat, name=f"down_blocks.{i}")(x, temb, context)
             skips.extend(block_skips)
 
         x = MidBlockCrossAttn(widths[-1], heads[-1], t_layers[-1], groups, eps, cfg.use_linear_projection,
-                              cfg.mid_block_scale_factor, self.dtype, name="mid_block")(x, temb, context)
+                              cfg.mid_block_scale_factor, self.dtype, self.remat, name="mid_block")(x, temb, context)
 
         # diffusers forwards the skip's size to each upsampler when the input size is not a
         # multiple of the overall up factor.
@@ -158,7 +162,7 @@ class UNet2DConditionModel(nn.Module):
             x = UpBlock(
                 r_widths[i], n, r_heads[i] if block_type == "CrossAttnUpBlock2D" else None, r_t_layers[i],
                 groups, eps, add_upsample=not is_final, use_linear_projection=cfg.use_linear_projection,
-                output_scale_factor=cfg.resnet_out_scale_factor, dtype=self.dtype,
+                output_scale_factor=cfg.resnet_out_scale_factor, dtype=self.dtype, remat=self.remat,
                 name=f"up_blocks.{i}")(x, block_skips, temb, context, size)
 
         x = GroupNorm(groups, eps, self.dtype, name="conv_norm_out")(x, silu=True)

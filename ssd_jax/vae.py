@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from .attention import Attention
 from .configs import VAEConfig
-from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv
+from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv, remat_if
 
 VAE_EPS = 1e-6
 
@@ -25,16 +25,17 @@ class VAEMidBlock(nn.Module):
     groups: int
     add_attention: bool = True
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x):
-        x = ResnetBlock2D(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.0")(x)
+        x = remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.0")(x)
         if self.add_attention:
             b, h, w, c = x.shape
             attn = Attention(heads=1, dim_head=c, qkv_bias=True, norm_groups=self.groups, norm_eps=VAE_EPS,
                              residual=True, dtype=self.dtype, name="attentions.0")
             x = attn(x.reshape(b, h * w, c)).reshape(b, h, w, c)
-        return ResnetBlock2D(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.1")(x)
+        return remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.1")(x)
 
 
 class DownEncoderBlock2D(nn.Module):
@@ -43,11 +44,12 @@ class DownEncoderBlock2D(nn.Module):
     groups: int
     add_downsample: bool
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x):
         for j in range(self.num_layers):
-            x = ResnetBlock2D(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
+            x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
         if self.add_downsample:
             x = Downsample2D(self.out_channels, padding=0, dtype=self.dtype, name="downsamplers.0")(x)
         return x
@@ -59,11 +61,12 @@ class UpDecoderBlock2D(nn.Module):
     groups: int
     add_upsample: bool
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, x):
         for j in range(self.num_layers):
-            x = ResnetBlock2D(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
+            x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
         if self.add_upsample:
             x = Upsample2D(self.out_channels, dtype=self.dtype, name="upsamplers.0")(x)
         return x
@@ -97,6 +100,7 @@ class Decoder(nn.Module):
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
+    remat: bool = False
 
     @nn.compact
     def __call__(self, z, fusers=None):
@@ -106,11 +110,13 @@ class Decoder(nn.Module):
             raise ValueError(f"decoder has {len(widths) + 1} fusion points, got {len(fusers)} fusers")
         fuse = (lambda level, x: fusers[level](x)) if fusers is not None else (lambda level, x: x)
         x = conv(widths[0], 3, dtype=self.dtype, name="conv_in")(z.astype(self.dtype))
-        x = VAEMidBlock(widths[0], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype, name="mid_block")(x)
+        x = VAEMidBlock(widths[0], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype, self.remat,
+                        name="mid_block")(x)
         x = fuse(0, x)
         for i, width in enumerate(widths):
             x = UpDecoderBlock2D(width, cfg.layers_per_block + 1, cfg.norm_num_groups,
-                                 add_upsample=i < len(widths) - 1, dtype=self.dtype, name=f"up_blocks.{i}")(x)
+                                 add_upsample=i < len(widths) - 1, dtype=self.dtype, remat=self.remat,
+                                 name=f"up_blocks.{i}")(x)
             x = fuse(i + 1, x)
         x = GroupNorm(cfg.norm_num_groups, VAE_EPS, self.dtype, name="conv_norm_out")(x, silu=True)
         return conv(cfg.out_channels, 3, dtype=self.dtype, name="conv_out")(x)

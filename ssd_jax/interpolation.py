@@ -1,0 +1,25 @@
+"""The barycentric interpolation baseline: linear interpolation inside the Delaunay
+triangulation of the sparse points, 0 outside their convex hull (as in the paper)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.interpolate import LinearNDInterpolator
+
+
+def barycentric_interpolate(sparse: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """``[H, W]`` sparse metres (0 = missing) -> dense ``[H, W]`` float32, 0 outside the hull.
+
+    Fewer than 3 points (or all collinear) cannot be triangulated: the result is all 0.
+    """
+    sparse = np.asarray(sparse, np.float64)
+    valid = (sparse > 0) & np.isfinite(sparse) if valid is None else np.asarray(valid, bool)
+    ys, xs = np.nonzero(valid)
+    if len(ys) < 3:
+        return np.zeros(sparse.shape, np.float32)
+    try:
+        interp = LinearNDInterpolator(np.stack([ys, xs], 1).astype(np.float64), sparse[ys, xs], fill_value=0.0)
+    except Exception:  # scipy.spatial.QhullError: degenerate (collinear) point sets
+        return np.zeros(sparse.shape, np.float32)
+    gy, gx = np.mgrid[0:sparse.shape[0], 0:sparse.shape[1]]
+    return interp(gy, gx).astype(np.float32)

@@ -1,0 +1,107 @@
+"""Typed training configs, presets, and ``key=value`` command-line overrides."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Learning rates are the peak values of the IterExponential schedule."""
+
+    name: str = "demo"
+    # Model: "tiny" random init (demo) or an inference checkpoint to start from (paper).
+    model: str = "tiny"
+    init: str = ""  # path of a converted ssd-jax checkpoint (python -m convert)
+    # Data
+    data: str = "synthetic"  # "synthetic" or "hypersim_vkitti"
+    hypersim: str = ""
+    vkitti: str = ""
+    synthetic_dir: str = ""  # default: <workdir>/synthetic
+    synthetic_train_scenes: int = 192
+    synthetic_eval_scenes: int = 16
+    synthetic_size: tuple[int, int] = (64, 64)  # H, W
+    hypersim_fraction: float = 0.9  # of batches; the rest from Virtual KITTI 2
+    density_min: float = 0.0016  # sparse points per pixel, drawn per sample uniformly
+    density_max: float = 0.05
+    hflip: bool = True
+    skip_corrupt: bool = False  # count and skip unreadable samples instead of failing
+    num_workers: int = 0  # grain background worker processes (0: in process)
+    # Optimisation
+    steps: int = 240  # optimizer steps
+    micro_batch: int = 8  # per device
+    accumulation: int = 1
+    lr_decoder: float = 1e-3
+    lr_unet: float = 1e-4
+    warmup_steps: int = 10
+    final_lr_ratio: float = 0.01
+    weight_decay: float = 1e-2
+    adam_b1: float = 0.9
+    adam_b2: float = 0.999
+    adam_eps: float = 1e-8
+    grad_clip: float = 1.0
+    dtype: str = "float32"  # compute dtype; params and optimizer state stay float32
+    remat: bool = False
+    shard_params: bool = False  # shard params/optimizer state over the data axis (saves memory)
+    seed: int = 0
+    # Checkpoints and feedback
+    save_every: int = 100
+    keep: int = 3
+    log_every: int = 10
+    eval_every: int = 0  # 0: only at the start and the end
+    progress: bool = True
+
+    @property
+    def effective_batch(self) -> int:
+        import jax
+
+        return self.micro_batch * self.accumulation * jax.device_count()
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "demo": TrainConfig(),
+    # Marigold-SSD fine-tuning (the paper's recipe): effective batch 32 = micro x accumulation x devices.
+    "paper": TrainConfig(
+        name="paper", model="checkpoint", data="hypersim_vkitti", steps=20_000, micro_batch=2, accumulation=16,
+        lr_decoder=3e-5, lr_unet=3e-6, warmup_steps=100, final_lr_ratio=0.01, save_every=500, keep=3,
+        log_every=10, eval_every=0, remat=True),
+}
+PRESETS["paper_low_density"] = dataclasses.replace(PRESETS["paper"], name="paper_low_density", density_max=0.005)
+
+
+def _parse_value(field: dataclasses.Field, text: str) -> Any:
+    typ = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", str(field.type))
+    if typ == "bool":
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"{field.name} expects true/false, got {text!r}")
+    if typ == "int":
+        return int(text)
+    if typ == "float":
+        return float(text)
+    if typ.startswith("tuple"):
+        parts = text.lower().replace("x", ",").split(",")
+        return tuple(int(p) for p in parts)
+    return text
+
+
+def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """``["steps=100", "lr_unet=1e-5", "synthetic_size=96x128"]`` -> new config. Unknown keys error."""
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    changes = {}
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        key = key.lstrip("-").replace("-", "_")
+        if not sep:
+            raise ValueError(f"override {item!r} is not key=value")
+        if key not in fields:
+            raise ValueError(f"unknown config key {key!r}; known: {', '.join(sorted(fields))}")
+        changes[key] = _parse_value(fields[key], value)
+    return dataclasses.replace(config, **changes)
+
+
+def to_dict(config: TrainConfig) -> dict:
+    return dataclasses.asdict(config)

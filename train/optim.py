@@ -1,0 +1,57 @@
+"""Marigold's learning-rate schedule and the AdamW optimizer over two labelled param groups."""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import optax
+
+# Trainable groups and their learning-rate labels; E (vae_encoder) and the text embedding are
+# frozen: they are not in the trainable tree at all (no gradient, no optimizer state).
+TRAINABLE_GROUPS = ("unet", "conditional_decoder")
+
+
+def iter_exponential(peak: float, total_steps: int, final_ratio: float = 0.01, warmup_steps: int = 100) -> optax.Schedule:
+    """Marigold's ``IterExponential`` times ``peak``: linear warm-up from 0 over ``warmup_steps``,
+    then ``exp((n - warmup) / (total - warmup) * ln(final_ratio))``, ``final_ratio`` from ``total``
+    on. ``n`` is the number of optimizer updates already applied (as torch's LambdaLR)."""
+    effective = total_steps - warmup_steps
+    log_ratio = jnp.log(final_ratio)
+
+    def schedule(n):
+        n = jnp.asarray(n, jnp.float32)
+        warm = n / max(warmup_steps, 1)
+        decay = jnp.exp((n - warmup_steps) / max(effective, 1) * log_ratio)
+        alpha = jnp.where((warmup_steps > 0) & (n < warmup_steps), warm,
+                          jnp.where(n >= total_steps, final_ratio, decay))
+        return peak * alpha
+
+    return schedule
+
+
+def param_labels(trainable: Mapping) -> dict:
+    """Label every leaf by its top-level group."""
+    return {group: jax.tree_util.tree_map(lambda _: group, sub) for group, sub in trainable.items()}
+
+
+def make_optimizer(cfg) -> optax.GradientTransformation:
+    """clip(global norm) -> per-group AdamW with its own schedule, wrapped in MultiSteps for accumulation."""
+    def adamw(peak):
+        return optax.adamw(iter_exponential(peak, cfg.steps, cfg.final_lr_ratio, cfg.warmup_steps),
+                           b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps, weight_decay=cfg.weight_decay)
+
+    tx = optax.chain(
+        optax.clip_by_global_norm(cfg.grad_clip),
+        optax.multi_transform({"conditional_decoder": adamw(cfg.lr_decoder), "unet": adamw(cfg.lr_unet)},
+                              param_labels),
+    )
+    if cfg.accumulation > 1:
+        tx = optax.MultiSteps(tx, every_k_schedule=cfg.accumulation)
+    return tx
+
+
+def current_lrs(cfg, step) -> dict[str, float]:
+    return {"lr_decoder": float(iter_exponential(cfg.lr_decoder, cfg.steps, cfg.final_lr_ratio, cfg.warmup_steps)(step)),
+            "lr_unet": float(iter_exponential(cfg.lr_unet, cfg.steps, cfg.final_lr_ratio, cfg.warmup_steps)(step))}
