@@ -52,7 +52,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
 
+    from . import compile_cache
     from .checkpoint import CheckpointError
+
+    compile_cache.enable()
     from .pipeline import InputError, Pipeline
     from .visualize import save_depth_png
 

@@ -26,3 +26,10 @@ def _torch_threads():
     yield
 
 
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _compile_cache(tmp_path_factory):
+    """CLIs run by the tests share one persistent compilation cache, private to this session."""
+    os.environ["SSD_JAX_COMPILE_CACHE"] = str(tmp_path_factory.mktemp("xla_cache"))
+    yield

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+from ssd_jax import compile_cache
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
 from ssd_jax.conditional_decoder import conditional_decoder_from_vae
 from ssd_jax.configs import config_from_dict
@@ -115,12 +116,22 @@ def param_shardings(tree, mesh, shard: bool):
 # Evaluation on held-out scenes
 
 
+_PREDICT_CACHE: dict = {}
+
+
+def _jitted_predict(model: SSDModel):
+    """One compiled ``model.predict`` per model (evaluation runs several times per run)."""
+    if id(model) not in _PREDICT_CACHE:
+        _PREDICT_CACHE[id(model)] = (model, jax.jit(model.predict))
+    return _PREDICT_CACHE[id(model)][1]
+
+
 def evaluate(model: SSDModel, params, dataset, n: int, density: float = 0.01, seed: int = 1234,
              zero_condition: bool = False) -> dict:
     """Held-out MAE/RMSE (metres, mean over images) with sparse points at ``density``."""
     if dataset is None:
         return {}
-    fwd = jax.jit(model.predict)
+    fwd = _jitted_predict(model)
     maes, rmses, b_maes, b_rmses, preds = [], [], [], [], []
     for i in range(min(n, len(dataset))):
         s = dataset.load(i)
@@ -211,6 +222,11 @@ def run(cfg: TrainConfig, workdir: Path) -> dict:
     frozen = jax.device_put(frozen, param_shardings(frozen, mesh, cfg.shard_params))
     tx = make_optimizer(cfg)
     opt_state = jax.jit(tx.init)(trainable)
+    # Commit every optimizer leaf to the mesh (replicated unless XLA sharded it like its param),
+    # so the step's outputs have the same shardings as its inputs: one compilation, not two.
+    replicated = NamedSharding(mesh, P())
+    opt_state = jax.device_put(opt_state, jax.tree_util.tree_map(
+        lambda x: x.sharding if isinstance(x.sharding, NamedSharding) else replicated, opt_state))
     rng = jax.random.PRNGKey(cfg.seed)
 
     datasets, weights, eval_set = build_datasets(cfg, workdir)
@@ -234,6 +250,7 @@ def run(cfg: TrainConfig, workdir: Path) -> dict:
     def full_params(tr):
         return {**jax.tree_util.tree_map(lambda a: a, frozen), **tr}
 
+    t0 = time.perf_counter()
     step_fn = jax.jit(make_train_step(model, tx), donate_argnums=(0, 1))
     metrics_log = MetricsLog(workdir)
     summary: dict = {"start_step": start}
@@ -244,6 +261,7 @@ def run(cfg: TrainConfig, workdir: Path) -> dict:
         summary["init_zero_condition"] = {k: v for k, v in init_zero.items() if k not in ("examples",)}
         (workdir / "init_eval.json").write_text(json.dumps(summary))
         init_examples = init_eval.get("examples", [])
+        log.info("evaluated the initial model (%.0f s)", time.perf_counter() - t0)
     else:
         prev = workdir / "init_eval.json"
         summary.update({k: v for k, v in (json.loads(prev.read_text()) if prev.is_file() else {}).items()
@@ -283,11 +301,13 @@ def run(cfg: TrainConfig, workdir: Path) -> dict:
                               "rng": rng}, it.get_state(), {"config": to_dict(cfg)})
     bar.close()
     ckpts.close()
+    log.info("trained %d steps (%.0f s since start)", cfg.steps - start, time.perf_counter() - t0)
 
     final = evaluate(eval_model, full_params(trainable), eval_set, cfg.synthetic_eval_scenes)
     final_zero = evaluate(eval_model, full_params(trainable), eval_set, cfg.synthetic_eval_scenes, zero_condition=True)
     if final.get("examples") and init_examples:
         save_predictions_png(workdir / "predictions.png", init_examples, final["examples"])
+    log.info("evaluated the trained model (%.0f s since start)", time.perf_counter() - t0)
     export = workdir / "export"
     save_checkpoint(export, full_params(jax.device_get(trainable)), ssd_config, overwrite=True)
     summary.update({"final": {k: v for k, v in final.items() if k != "examples"},
@@ -324,9 +344,12 @@ def main(argv=None) -> int:
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() (multi-host)")
     p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. steps=100 micro_batch=4")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
+    for noisy in ("absl", "orbax", "jax"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
     if args.distributed:
         jax.distributed.initialize()
+    compile_cache.enable()
     cfg = PRESETS[args.config]
     extra = [f"{k}={v}" for k, v in (("init", args.init), ("hypersim", args.hypersim), ("vkitti", args.vkitti)) if v]
     try:

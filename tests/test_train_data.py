@@ -1,0 +1,118 @@
+"""Loaders read fixtures in the real Hypersim / Virtual KITTI 2 layouts; the grain pipeline."""
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from train.data.datasets import DataError, Hypersim, VirtualKITTI2
+from train.data.loader import sample_sparse, training_iterator
+from train.data.synthetic import render_scene, write_hypersim_layout, write_vkitti_layout
+
+
+@pytest.fixture(scope="module")
+def hypersim_root(tmp_path_factory):
+    """Two frames at Hypersim's real 768x1024, depth_plane uint16 mm, Marigold's csv."""
+    root = tmp_path_factory.mktemp("hypersim")
+    write_hypersim_layout(root, "train", 2, 768, 1024, seed=3)
+    return root
+
+
+@pytest.fixture(scope="module")
+def vkitti_root(tmp_path_factory):
+    """Two frames at VKITTI2's real 375x1242, depth uint16 cm with sky = 65535."""
+    root = tmp_path_factory.mktemp("vkitti")
+    write_vkitti_layout(root, 2, 375, 1242, seed=4)
+    return root
+
+
+def test_hypersim_reader(hypersim_root):
+    ds = Hypersim(hypersim_root, "train")
+    assert len(ds) == 2
+    s = ds.load(1)
+    assert s["rgb"].shape == (480, 640, 3) and s["rgb"].dtype == np.uint8
+    assert s["depth"].shape == (480, 640) and s["depth"].dtype == np.float32
+    mm = np.asarray(Image.open(ds.items[1][1]))
+    assert mm.dtype == np.uint16 and mm.shape == (768, 1024)
+    # Nearest resize: every depth value is one of the stored millimetre values, in metres.
+    stored = set(np.unique(mm).tolist())
+    assert set(np.unique(np.round(s["depth"] * 1000).astype(int)).tolist()) <= stored
+    _, depth_m = render_scene(1, "room", 768, 1024, 3)
+    np.testing.assert_allclose(s["depth"][240, 320], depth_m[384, 512], atol=0.05)
+    np.testing.assert_array_equal(s["valid"], (s["depth"] > 1e-5) & (s["depth"] < 65))
+
+
+def test_vkitti_reader_crop_units_and_sky(vkitti_root):
+    ds = VirtualKITTI2(vkitti_root)
+    s = ds.load(0)
+    assert s["rgb"].shape == (352, 1216, 3) and s["depth"].shape == (352, 1216)
+    raw = np.asarray(Image.open(ds.items[0][1]))
+    assert raw.shape == (375, 1242) and (raw == 65535).any()  # sky stored as 655.35 m
+    top, left = 375 - 352, (1242 - 1216) // 2
+    np.testing.assert_allclose(s["depth"], raw[top:, left:left + 1216] / 100.0, rtol=1e-6)
+    sky = raw[top:, left:left + 1216] == 65535
+    assert sky.any() and not s["valid"][sky].any()  # the sky is excluded (>= 80 m)
+    assert s["valid"][~sky & (raw[top:, left:left + 1216] < 8000)].all()
+
+
+def test_missing_and_corrupt_files_named(tmp_path):
+    write_hypersim_layout(tmp_path, "train", 3, 24, 32)
+    ds = Hypersim(tmp_path, "train", size=None)
+    rgb1, depth2 = ds.items[1][0], ds.items[2][1]
+    rgb1.write_bytes(b"not a png")
+    depth2.unlink()
+    with pytest.raises(DataError, match=rgb1.name):
+        ds.load(1)
+    with pytest.raises(DataError, match=f"missing depth file .*{depth2.name}"):
+        ds.load(2)
+    with pytest.raises(DataError, match="filename_meta_val.csv"):
+        Hypersim(tmp_path, "val")
+    with pytest.raises(DataError, match="no Scene"):
+        VirtualKITTI2(tmp_path)
+    # The pipeline fails naming the file, or counts a skip when asked to.
+    it = training_iterator([ds], [1.0], 3, 0, (0.01, 0.05), skip_corrupt=False)
+    with pytest.raises(DataError, match="rgb_cam_00_fr0001.png|depth_plane_cam_00_fr0002.png"):
+        for _ in range(2):
+            next(it)
+    it = training_iterator([ds], [1.0], 3, 0, (0.01, 0.05), skip_corrupt=True)
+    skipped = sum(int(next(it)["skipped"].sum()) for _ in range(4))
+    assert skipped > 0
+
+
+def test_mixing_sparsity_flip_and_resumable_state(tmp_path):
+    write_hypersim_layout(tmp_path / "h", "train", 12, 16, 24)
+    write_vkitti_layout(tmp_path / "v", 4, 20, 30)
+    sets = [Hypersim(tmp_path / "h", "train", size=None), VirtualKITTI2(tmp_path / "v", crop=False)]
+    it = training_iterator(sets, [0.9, 0.1], 2, 0, (0.0016, 0.05))
+    shapes = [next(it)["rgb"].shape[1:3] for _ in range(100)]
+    assert shapes.count((20, 30)) == 10 and shapes.count((16, 24)) == 90  # 9:1 by whole batches
+    state = it.get_state()
+    a = [next(it) for _ in range(3)]
+    it2 = training_iterator(sets, [0.9, 0.1], 2, 0, (0.0016, 0.05))
+    it2.set_state(state)
+    b = [next(it2) for _ in range(3)]
+    for x, y in zip(a, b):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    batch = a[0]
+    assert batch["rgb"].dtype == np.float32 and -1 <= batch["rgb"].min() and batch["rgb"].max() <= 1
+    assert not np.any(batch["sparse"] & ~batch["valid"])
+
+
+def test_random_horizontal_flip(tmp_path):
+    write_hypersim_layout(tmp_path, "train", 1, 16, 24)
+    ds = Hypersim(tmp_path, "train", size=None)
+    orig = ds.load(0)["rgb"].astype(np.float32) / 127.5 - 1
+    it = training_iterator([ds], [1.0], 1, 0, (0.01, 0.05), hflip=True)
+    seen = [next(it)["rgb"][0] for _ in range(24)]
+    n_plain = sum(np.array_equal(x, orig) for x in seen)
+    n_flip = sum(np.array_equal(x, orig[:, ::-1]) for x in seen)
+    assert n_plain + n_flip == 24 and 4 <= n_flip <= 20
+
+
+def test_sparse_density():
+    rng = np.random.default_rng(0)
+    valid = np.ones((48, 64), bool)
+    valid[:5] = False
+    for density in (0.0016, 0.05):
+        m = sample_sparse(valid, density, rng)
+        assert m.sum() == max(2, round(density * valid.size)) and not (m & ~valid).any()

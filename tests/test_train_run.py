@@ -1,0 +1,176 @@
+"""train.run: exact resume after SIGKILL, data-parallel equivalence, config overrides."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from train.config import PRESETS, apply_overrides
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["synthetic_train_scenes=20", "synthetic_eval_scenes=2", "synthetic_size=32x32", "micro_batch=2",
+         "accumulation=2", "log_every=5", "progress=false", "keep=5"]
+
+
+def _run(workdir, *extra, wait=True):
+    cmd = [sys.executable, "-m", "train.run", "--workdir", str(workdir), *SMALL, *extra]
+    if wait:
+        return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _restore(workdir, step):
+    import orbax.checkpoint as ocp
+
+    with ocp.CheckpointManager(Path(workdir).resolve() / "checkpoints") as m:
+        out = m.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), data=ocp.args.JsonRestore()))
+    return out["state"], out["data"]
+
+
+def _leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_overrides_and_presets():
+    cfg = apply_overrides(PRESETS["demo"], ["steps=7", "synthetic_size=48x64", "remat=true", "lr_unet=1e-5"])
+    assert (cfg.steps, cfg.synthetic_size, cfg.remat, cfg.lr_unet) == (7, (48, 64), True, 1e-5)
+    with pytest.raises(ValueError, match="unknown config key 'stepz'"):
+        apply_overrides(cfg, ["stepz=3"])
+    p = PRESETS["paper"]
+    assert (p.lr_decoder, p.lr_unet, p.warmup_steps, p.steps, p.weight_decay, p.grad_clip) == (3e-5, 3e-6, 100, 20000, 1e-2, 1.0)
+    assert p.micro_batch * p.accumulation == 32 and (p.density_min, p.density_max) == (0.0016, 0.05)
+    assert PRESETS["paper_low_density"].density_max == 0.005
+
+
+def test_resume_after_sigkill_is_exact(tmp_path):
+    synth = tmp_path / "synthetic"
+    common = ["steps=24", "save_every=12", f"synthetic_dir={synth}"]
+    full = _run(tmp_path / "full", *common)
+    assert full.returncode == 0, full.stdout + full.stderr
+    assert "held-out, trained" in full.stdout
+
+    proc = _run(tmp_path / "killed", *common, wait=False)
+    ckpt = tmp_path / "killed" / "checkpoints" / "12"
+    deadline = time.time() + 600
+    while not (ckpt / "_CHECKPOINT_METADATA").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt.is_dir(), "the first run did not reach its first checkpoint"
+    assert not (tmp_path / "killed" / "checkpoints" / "24").exists(), "killed too late to test resume"
+
+    resumed = _run(tmp_path / "killed", *common)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "resuming from step 12" in resumed.stdout
+
+    a_state, a_data = _restore(tmp_path / "full", 24)
+    b_state, b_data = _restore(tmp_path / "killed", 24)
+    assert a_data == b_data
+    for x, y in zip(_leaves(a_state), _leaves(b_state), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_interrupted_save_is_ignored(tmp_path):
+    """A temporary (unfinished) Orbax step directory is never taken as the latest checkpoint."""
+    from train.checkpointing import TrainCheckpoints
+
+    d = tmp_path / "checkpoints"
+    ck = TrainCheckpoints(d, keep=3)
+    ck.save(2, {"x": np.arange(3.0)}, {"next_index": 4}, {"config": {}})
+    (d / "4.orbax-checkpoint-tmp-123").mkdir()
+    (d / "4.orbax-checkpoint-tmp-123" / "state").mkdir()
+    ck.close()
+    again = TrainCheckpoints(d, keep=3)
+    assert again.latest_step() == 2
+    state, data, _ = again.restore(2, {"x": np.zeros(3)})
+    np.testing.assert_array_equal(state["x"], np.arange(3.0)) and data == {"next_index": 4}
+
+
+DP_SCRIPT = textwrap.dedent("""
+    import os, sys, json
+    import jax, jax.numpy as jnp, numpy as np, optax
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    sys.path.insert(0, os.getcwd())
+    jax.config.update("jax_default_matmul_precision", "highest")
+    from train.config import PRESETS, apply_overrides
+    from train.run import build_model, param_shardings
+    from train.step import split_params
+    from train.optim import make_optimizer
+    from ssd_jax.pipeline import SSDModel
+    assert jax.device_count() == 2, jax.devices()
+    cfg = apply_overrides(PRESETS["demo"], ["accumulation=1", "micro_batch=2", "warmup_steps=0"])
+    params, ssd = build_model(cfg)
+    model = SSDModel(ssd)
+    tx = make_optimizer(cfg)
+    rng = np.random.default_rng(0)
+    B, H, W = 4, 16, 16
+    depth = rng.uniform(1, 9, (B, H, W)).astype(np.float32)
+    batch = {"rgb": rng.uniform(-1, 1, (B, H, W, 3)).astype(np.float32), "depth": depth,
+             "valid": rng.uniform(size=(B, H, W)) < 0.95, "sparse": rng.uniform(size=(B, H, W)) < 0.05}
+    results, grads = {}, {}
+    from train.step import loss_fn
+    for name, devices, shard in (("one", jax.devices()[:1], False), ("two", jax.devices(), False),
+                                 ("two_sharded", jax.devices(), True)):
+        mesh = jax.make_mesh((len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices)
+        tr, fr = split_params(params)
+        tr = jax.device_put(tr, param_shardings(tr, mesh, shard))
+        fr = jax.device_put(fr, param_shardings(fr, mesh, shard))
+        opt = jax.jit(tx.init)(tr)
+        b = {k: jax.device_put(v, NamedSharding(mesh, P("data"))) for k, v in batch.items()}
+        def grad_and_step(tr, opt, fr, b):  # the train step's maths, also returning the gradient
+            g = jax.grad(lambda t: loss_fn(t, fr, b, model)[0])(tr)
+            updates, _ = tx.update(g, opt, tr)
+            return g, optax.apply_updates(tr, updates)
+        g, new = jax.jit(grad_and_step)(tr, opt, fr, b)
+        grads[name] = [np.asarray(x) for x in jax.tree_util.tree_leaves(g)]
+        results[name] = [np.asarray(x) for x in jax.tree_util.tree_leaves(new)]
+        if shard:
+            n_sharded = sum(1 for x in jax.tree_util.tree_leaves(tr) if not x.sharding.is_fully_replicated)
+            assert n_sharded > 0
+    start = [np.asarray(x) for x in jax.tree_util.tree_leaves(split_params(params)[0])]
+    g_top = max(float(np.abs(x).max()) for x in grads["one"])
+    lr = max(cfg.lr_decoder, cfg.lr_unet)
+    out = {}
+    for name in ("two", "two_sharded"):
+        # Adam's g / (|g| + eps) turns the float noise of a different reduction order on a tiny
+        # gradient into an update error of ~lr * noise / |g|; elements with |g| < 1e-4 max|g| are
+        # only bounded (|update| <= lr), the others compared.
+        p_err, n_noise, n_all, noise_upd = 0.0, 0, 0, 0.0
+        for a, b, s, g in zip(results[name], results["one"], start, grads["one"]):
+            noise = np.abs(g) < 1e-4 * g_top
+            n_noise += int(noise.sum())
+            n_all += noise.size
+            if noise.any():
+                noise_upd = max(noise_upd, float(np.abs(a - s)[noise].max()))
+            if (~noise).any():
+                p_err = max(p_err, float(np.abs(a - b)[~noise].max()))
+        scale = max(float(np.abs(b).max()) for b in results["one"])
+        g_err = max(float(np.abs(a - b).max()) for a, b in zip(grads[name], grads["one"])) / g_top
+        moved = max(float(np.abs(a - s).max()) for a, s in zip(results["one"], start))
+        out[name] = {"rel_err": p_err / scale, "grad_rel_err": g_err, "moved": moved,
+                     "noise_fraction": n_noise / n_all, "noise_update_over_lr": noise_upd / lr}
+    print("DP", json.dumps(out))
+""")
+
+
+def test_data_parallel_step_equals_single_device(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", DP_SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = json.loads(r.stdout.split("DP ", 1)[1])
+    print(res)
+    for name in ("two", "two_sharded"):
+        r = res[name]
+        assert r["moved"] > 0
+        assert r["grad_rel_err"] <= 1e-5, (name, r)  # float32 all-reduce order
+        assert r["rel_err"] <= 1e-6, (name, r)
+        assert r["noise_fraction"] < 0.5 and r["noise_update_over_lr"] <= 1.1, (name, r)
