@@ -14,7 +14,6 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-from flax import traverse_util
 
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
 from ssd_jax.conditional_decoder import ConditionalDecoder, conditional_decoder_from_vae

@@ -37,7 +37,7 @@ import numpy as np
 
 from .configs import VAEConfig
 from .layers import Downsample2D, Dtype, conv
-from .vae import VAE_EPS, Decoder, DownEncoderBlock2D, VAEMidBlock
+from .vae import Decoder, DownEncoderBlock2D, VAEMidBlock
 
 CONDITION_CHANNELS = 4  # C repeated x3 + validity mask
 

@@ -92,7 +92,8 @@ def test_interrupted_save_is_ignored(tmp_path):
     again = TrainCheckpoints(d, keep=3)
     assert again.latest_step() == 2
     state, data, _ = again.restore(2, {"x": np.zeros(3)})
-    np.testing.assert_array_equal(state["x"], np.arange(3.0)) and data == {"next_index": 4}
+    np.testing.assert_array_equal(state["x"], np.arange(3.0))
+    assert data == {"next_index": 4}
 
 
 DP_SCRIPT = textwrap.dedent("""

@@ -1,6 +1,5 @@
 """One training step in JAX equals the same step in torch, and the LR schedule is Marigold's."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

@@ -13,7 +13,6 @@ command again), ``metrics.jsonl``, ``tb/`` (TensorBoard), ``predictions.png``, `
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
 import sys
@@ -167,8 +166,10 @@ def save_predictions_png(path: Path, before: list, after: list) -> None:
         vmax = np.percentile(gt[gt > 0], 98) if (gt > 0).any() else 1.0
         for c, (img, title) in enumerate([(rgb, "RGB"), (gt, "GT depth"), (before[r][2], "at init"), (pred, "trained")]):
             ax = axes[r, c]
-            ax.imshow(img if c == 0 else img, cmap=None if c == 0 else "Spectral", vmin=None if c == 0 else 0,
-                      vmax=None if c == 0 else vmax)
+            if c == 0:
+                ax.imshow(img)
+            else:
+                ax.imshow(img, cmap="Spectral", vmin=0, vmax=vmax)
             ax.set_axis_off()
             if r == 0:
                 ax.set_title(title)
@@ -248,7 +249,7 @@ def run(cfg: TrainConfig, workdir: Path) -> dict:
     trainable, opt_state, rng = state["trainable"], state["opt_state"], state["rng"]
 
     def full_params(tr):
-        return {**jax.tree_util.tree_map(lambda a: a, frozen), **tr}
+        return {**frozen, **tr}
 
     t0 = time.perf_counter()
     step_fn = jax.jit(make_train_step(model, tx), donate_argnums=(0, 1))

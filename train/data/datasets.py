@@ -49,6 +49,14 @@ def _read_uint16(path: Path) -> np.ndarray:
     return arr.astype(np.float32)
 
 
+def _read_pair(rgb_path: Path, depth_path: Path, units_per_metre: float) -> tuple[np.ndarray, np.ndarray]:
+    """RGB uint8 and depth in metres of one frame; sizes must agree."""
+    rgb, depth = _read_rgb(rgb_path), _read_uint16(depth_path) / units_per_metre
+    if rgb.shape[:2] != depth.shape:
+        raise DataError(f"{rgb_path} is {rgb.shape[:2]} but {depth_path} is {depth.shape}")
+    return rgb, depth
+
+
 def _resize(rgb: np.ndarray, depth: np.ndarray, size: tuple[int, int]):
     h, w = size
     if rgb.shape[:2] == (h, w):
@@ -80,9 +88,7 @@ class Hypersim:
 
     def load(self, i: int) -> dict:
         rgb_path, depth_path = self.items[i]
-        rgb, depth = _read_rgb(rgb_path), _read_uint16(depth_path) / 1000.0
-        if rgb.shape[:2] != depth.shape:
-            raise DataError(f"{rgb_path} is {rgb.shape[:2]} but {depth_path} is {depth.shape}")
+        rgb, depth = _read_pair(rgb_path, depth_path, 1000.0)  # millimetres
         if self.size:
             rgb, depth = _resize(rgb, depth, self.size)
         return {"rgb": rgb, "depth": depth.astype(np.float32), "valid": (depth > 1e-5) & (depth < self.max_depth)}
@@ -111,9 +117,7 @@ class VirtualKITTI2:
 
     def load(self, i: int) -> dict:
         rgb_path, depth_path = self.items[i]
-        rgb, depth = _read_rgb(rgb_path), _read_uint16(depth_path) / 100.0
-        if rgb.shape[:2] != depth.shape:
-            raise DataError(f"{rgb_path} is {rgb.shape[:2]} but {depth_path} is {depth.shape}")
+        rgb, depth = _read_pair(rgb_path, depth_path, 100.0)  # centimetres
         if self.crop:
             h, w = depth.shape
             ch, cw = self.crop_size
