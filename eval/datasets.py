@@ -1,0 +1,224 @@
+"""Readers for each benchmark's own release, following the Marigold-DC evaluation protocol.
+
+Each reader is a generator of :class:`eval.layout.Sample` (RGB uint8, sparse and GT in float32
+metres, 0 = missing). A missing file or folder raises :class:`RawDataError` naming it.
+
+| dataset | source (``--src``) | sparse condition |
+| --- | --- | --- |
+| nyu | ``nyu_img_gt.h5`` (``img``, ``gt``) + ``nyu_pred_with_500.h5`` (``hints``) | the stored 500 hints |
+| scannet | ``sceneXXXX_XX/{color,depth}/`` frames (+ a ``scene/frame`` split list) | 500 points of GT |
+| ibims | ``*.mat`` (``data.rgb/depth/mask_invalid/mask_transp/calib``) | 1000 points of GT |
+| void150/500/1500 | ``void_release/`` with ``void_N/test_*.txt`` lists | the release's sparse maps |
+| kitti | ``depth_selection/val_selection_cropped/`` | ``velodyne_raw``, outlier-filtered |
+| ddad | VPP4DC ``pregenerated/val/{rgb,gt,hints,intrinsics}`` | ``hints``, outlier-filtered |
+| synthetic | none (ray-cast rooms and streets) | 500 points of GT |
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from ssd_jax.synthetic import render_scene
+
+from .layout import Sample
+from .lidar_filter import filter_lidar_outliers
+from .sampling import SEED, sparse_from_gt
+
+log = logging.getLogger(__name__)
+
+# NYUv2 colour camera (the dataset's published calibration) at half resolution, cropped 320x240 -> 304x228.
+NYU_INTRINSICS = np.array([[518.8579 / 2, 0, 325.5824 / 2 - 8], [0, 519.4696 / 2, 253.7362 / 2 - 6], [0, 0, 1]])
+SCANNET_SIZE = (640, 480)  # (W, H) of the evaluated frames
+
+
+class RawDataError(ValueError):
+    """A dataset release that is missing files or has an unexpected format; the message names them."""
+
+
+def _need(path: Path, what: str) -> Path:
+    if not path.exists():
+        raise RawDataError(f"{what} not found: {path}")
+    return path
+
+
+def read_png_depth(path: Path, scale: float) -> np.ndarray:
+    """uint16 depth PNG -> float32 metres (``value / scale``; 0 stays 0 = missing)."""
+    _need(path, "depth PNG")
+    arr = np.asarray(Image.open(path))
+    if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
+        raise RawDataError(f"{path}: expected a single-channel 16-bit depth PNG, got shape {arr.shape} dtype {arr.dtype}")
+    return (arr.astype(np.float64) / scale).astype(np.float32)
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    _need(path, "image")
+    return np.asarray(Image.open(path).convert("RGB"))
+
+
+def _hw_first(x: np.ndarray, channels: int | None) -> np.ndarray:
+    """HDF5 samples stored CHW or HWC (or with a singleton channel) -> HWC / HW."""
+    x = np.asarray(x)
+    if channels is None:
+        return np.squeeze(x)
+    if x.ndim == 3 and x.shape[0] == channels and x.shape[-1] != channels:
+        x = np.transpose(x, (1, 2, 0))
+    return x
+
+
+# ------------------------------------------------------------------------------------------
+
+
+def nyu(src: Path) -> Iterator[Sample]:
+    """NYUv2 test set (654 images, 304x228) from the sparsity-agnostic-DC HDF5 bundles."""
+    import h5py
+
+    img_gt = _need(src / "nyu_img_gt.h5", "NYUv2 RGB+GT bundle")
+    hints = _need(src / "nyu_pred_with_500.h5", "NYUv2 500-hint bundle")
+    with h5py.File(img_gt, "r") as f, h5py.File(hints, "r") as g:
+        for key, file, name in (("img", f, img_gt), ("gt", f, img_gt), ("hints", g, hints)):
+            if key not in file:
+                raise RawDataError(f"{name} has no dataset '{key}' (it has {sorted(file.keys())})")
+        n = len(f["gt"])
+        if len(f["img"]) != n or len(g["hints"]) != n:
+            raise RawDataError(f"NYUv2 bundles disagree: {len(f['img'])} images, {n} GT maps, {len(g['hints'])} hint maps")
+        for i in range(n):
+            rgb = _hw_first(f["img"][i], 3)
+            if rgb.dtype != np.uint8:
+                rgb = np.clip(np.round(rgb * (255.0 if rgb.max() <= 1.0 else 1.0)), 0, 255).astype(np.uint8)
+            yield Sample(f"{i:04d}", rgb, _hw_first(g["hints"][i], None).astype(np.float32),
+                         _hw_first(f["gt"][i], None).astype(np.float32), NYU_INTRINSICS)
+
+
+def _scannet_frames(src: Path, split: Path | None) -> list[tuple[str, str]]:
+    if split is None:
+        log.warning("no --split given: using every frame under %s, not Marigold-DC's 745-frame split", src)
+        return [(p.parent.parent.name, p.stem) for p in sorted(src.glob("*/depth/*.png"))]
+    frames = []
+    for line in _need(split, "ScanNet split list").read_text().splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        first = Path(parts[0])  # "sceneXXXX_XX/frame" or "sceneXXXX_XX/color/frame.jpg ..."
+        frames.append((first.parts[0], first.stem))
+    if not frames:
+        raise RawDataError(f"{split} lists no frames")
+    return frames
+
+
+def scannet(src: Path, split: Path | None = None, num_points: int = 500) -> Iterator[Sample]:
+    """ScanNet frames: colour resized to 640x480 (bilinear, antialiased), depth uint16 mm."""
+    for scene, frame in _scannet_frames(src, split):
+        base = src / scene
+        colour = next((base / "color" / f"{frame}{ext}" for ext in (".jpg", ".png") if (base / "color" / f"{frame}{ext}").is_file()),
+                      base / "color" / f"{frame}.jpg")
+        rgb_img = Image.open(_need(colour, "ScanNet colour frame")).convert("RGB")
+        if rgb_img.size != SCANNET_SIZE:
+            rgb_img = rgb_img.resize(SCANNET_SIZE, Image.BILINEAR)
+        gt = read_png_depth(base / "depth" / f"{frame}.png", 1000.0)
+        if gt.shape[::-1] != SCANNET_SIZE:
+            raise RawDataError(f"{base / 'depth' / frame}.png is {gt.shape[1]}x{gt.shape[0]}, expected 640x480")
+        k_file = base / "intrinsic" / "intrinsic_depth.txt"
+        k = np.loadtxt(k_file)[:3, :3] if k_file.is_file() else None
+        yield Sample(f"{scene}_{frame}", np.asarray(rgb_img), sparse_from_gt(gt, num_points, SEED), gt, k)
+
+
+def ibims(src: Path, num_points: int = 1000) -> Iterator[Sample]:
+    """iBims-1 core set (100 images, 640x480): valid = mask_transp * mask_invalid * (depth != 0)."""
+    from scipy.io import loadmat
+
+    files = sorted(src.rglob("*.mat"))
+    if not files:
+        raise RawDataError(f"no iBims-1 .mat files under {src}")
+    for path in files:
+        mat = loadmat(path)
+        if "data" not in mat:
+            raise RawDataError(f"{path} has no 'data' struct")
+        data = mat["data"]
+        fields = data.dtype.names or ()
+        missing = [k for k in ("rgb", "depth", "mask_invalid", "mask_transp") if k not in fields]
+        if missing:
+            raise RawDataError(f"{path}: the data struct lacks {missing} (has {list(fields)})")
+        depth = np.asarray(data["depth"][0][0], np.float64)
+        valid = (np.asarray(data["mask_transp"][0][0]) != 0) & (np.asarray(data["mask_invalid"][0][0]) != 0) & (depth != 0)
+        gt = np.where(valid, depth, 0).astype(np.float32)
+        calib = np.asarray(data["calib"][0][0], np.float64).T if "calib" in fields else None  # stored transposed
+        yield Sample(path.stem, np.asarray(data["rgb"][0][0], np.uint8), sparse_from_gt(gt, num_points, SEED), gt, calib)
+
+
+def _resolve(root: Path, listed: str) -> Path:
+    """A path from a VOID list: relative to the release root, its parent, or with leading folders stripped."""
+    rel = Path(listed)
+    for base in (root, root.parent, *root.parents):
+        if (base / rel).exists():
+            return base / rel
+    for k in range(1, len(rel.parts)):
+        if (root / Path(*rel.parts[k:])).exists():
+            return root / Path(*rel.parts[k:])
+    raise RawDataError(f"VOID list entry {listed!r} not found under {root}")
+
+
+def void(src: Path, density: int) -> Iterator[Sample]:
+    """VOID test set at 150, 500 or 1500 points: the release's lists, PNG depth / 256."""
+    root = src / f"void_{density}" if (src / f"void_{density}").is_dir() else src
+    lists = {k: root / f"test_{k}.txt" for k in ("image", "sparse_depth", "ground_truth", "intrinsics")}
+    for k in ("image", "sparse_depth", "ground_truth"):
+        _need(lists[k], f"VOID test_{k}.txt")
+    read = {k: [x.strip() for x in p.read_text().splitlines() if x.strip()] for k, p in lists.items() if p.is_file()}
+    n = len(read["image"])
+    if len(read["sparse_depth"]) != n or len(read["ground_truth"]) != n:
+        raise RawDataError(f"VOID lists disagree under {root}: {n} images, {len(read['sparse_depth'])} sparse, "
+                           f"{len(read['ground_truth'])} ground truth")
+    release = root.parent
+    for i in range(n):
+        image = _resolve(release, read["image"][i])
+        k = np.loadtxt(_resolve(release, read["intrinsics"][i])) if "intrinsics" in read else None
+        yield Sample(f"{image.parent.parent.name}_{image.stem}", read_rgb(image),
+                     read_png_depth(_resolve(release, read["sparse_depth"][i]), 256.0),
+                     read_png_depth(_resolve(release, read["ground_truth"][i]), 256.0), k)
+
+
+def kitti(src: Path, window: int = 7, threshold: float = 1.5) -> Iterator[Sample]:
+    """KITTI-DC ``val_selection_cropped`` (1000 images, 1216x352); LiDAR hints outlier-filtered."""
+    root = next((p for p in (src / "depth_selection" / "val_selection_cropped", src / "val_selection_cropped", src)
+                 if (p / "image").is_dir()), None)
+    if root is None:
+        raise RawDataError(f"no val_selection_cropped/image folder under {src}")
+    images = sorted((root / "image").glob("*.png"))
+    if not images:
+        raise RawDataError(f"{root / 'image'} holds no PNG images")
+    for image in images:
+        if "_sync_image_" not in image.name:
+            raise RawDataError(f"{image.name}: not a KITTI-DC selection name (…_sync_image_NNNNNNNNNN_image_0X.png)")
+        hints = read_png_depth(root / "velodyne_raw" / image.name.replace("_sync_image_", "_sync_velodyne_raw_", 1), 256.0)
+        gt = read_png_depth(root / "groundtruth_depth" / image.name.replace("_sync_image_", "_sync_groundtruth_depth_", 1), 256.0)
+        k_file = root / "intrinsics" / f"{image.stem}.txt"
+        k = np.loadtxt(k_file).reshape(3, 3) if k_file.is_file() else None
+        yield Sample(image.stem, read_rgb(image), filter_lidar_outliers(hints, window, threshold), gt, k)
+
+
+def ddad(src: Path, window: int = 7, threshold: float = 1.5) -> Iterator[Sample]:
+    """DDAD validation (front camera, 1936x1216) as pregenerated by VPP4DC; hints outlier-filtered."""
+    root = next((p for p in (src / "pregenerated" / "val", src / "val", src) if (p / "gt").is_dir()), None)
+    if root is None:
+        raise RawDataError(f"no pregenerated/val/gt folder under {src}")
+    names = sorted(p.stem for p in (root / "gt").glob("*.png"))
+    if not names:
+        raise RawDataError(f"{root / 'gt'} holds no PNG depth maps")
+    for name in names:
+        k_file = root / "intrinsics" / f"{name}.txt"
+        k = np.loadtxt(k_file).reshape(3, 3) if k_file.is_file() else None
+        hints = read_png_depth(root / "hints" / f"{name}.png", 256.0)
+        yield Sample(name, read_rgb(root / "rgb" / f"{name}.png"), filter_lidar_outliers(hints, window, threshold),
+                     read_png_depth(root / "gt" / f"{name}.png", 256.0), k)
+
+
+def synthetic(count: int = 16, size: tuple[int, int] = (240, 320), num_points: int = 500, seed: int = 0) -> Iterator[Sample]:
+    """Ray-cast rooms and streets (alternating) with ``num_points`` seeded points of their GT."""
+    for i in range(count):
+        rgb, depth = render_scene(i, "room" if i % 2 == 0 else "street", size[0], size[1], seed + 50_000)
+        yield Sample(f"{i:04d}", rgb, sparse_from_gt(depth, num_points, SEED), depth)

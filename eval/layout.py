@@ -1,0 +1,110 @@
+"""The common evaluation layout that ``eval.prepare`` writes and ``eval.run`` reads.
+
+    DIR/meta.json            {"dataset", "processing_resolution", "count", ...}
+    DIR/rgb/<name>.png       uint8 RGB
+    DIR/sparse/<name>.npy    [H, W] float32 metres, 0 = missing (the benchmark's condition)
+    DIR/gt/<name>.npy        [H, W] float32 metres, 0 = missing
+    DIR/intrinsics/<name>.txt  optional 3x3 camera matrix
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+
+class LayoutError(ValueError):
+    """An evaluation folder that is missing, incomplete or inconsistent; the message names it."""
+
+
+@dataclasses.dataclass
+class Sample:
+    name: str
+    rgb: np.ndarray  # [H, W, 3] uint8
+    sparse: np.ndarray  # [H, W] float32 metres, 0 = missing
+    gt: np.ndarray  # [H, W] float32 metres, 0 = missing
+    intrinsics: np.ndarray | None = None  # [3, 3]
+
+
+def _atomic(path: Path, write) -> None:
+    """``write(file object)`` into a temporary file, then rename: no half-written file is left."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        write(f)
+    os.replace(tmp, path)
+
+
+class LayoutWriter:
+    """Writes samples one by one; ``close()`` writes ``meta.json`` (its presence marks a complete set)."""
+
+    def __init__(self, root: str | Path, dataset: str, processing_resolution: int, **meta):
+        self.root = Path(root)
+        if (self.root / "meta.json").exists():
+            raise LayoutError(f"{self.root} already holds a prepared dataset (meta.json): choose another --out "
+                              "or remove it first")
+        for sub in ("rgb", "sparse", "gt", "intrinsics"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+        self.meta = {"dataset": dataset, "processing_resolution": processing_resolution, **meta}
+        self.count = 0
+        self.points: list[int] = []
+
+    def write(self, s: Sample) -> None:
+        h, w = s.gt.shape
+        if s.rgb.shape != (h, w, 3) or s.rgb.dtype != np.uint8 or s.sparse.shape != (h, w):
+            raise LayoutError(f"sample {s.name}: rgb {s.rgb.shape} {s.rgb.dtype}, sparse {s.sparse.shape} and "
+                              f"gt {s.gt.shape} do not agree (need [H, W, 3] uint8, [H, W], [H, W])")
+        _atomic(self.root / "rgb" / f"{s.name}.png", lambda f: Image.fromarray(s.rgb).save(f, format="PNG"))
+        for sub, arr in (("sparse", s.sparse), ("gt", s.gt)):
+            arr = np.where(np.isfinite(arr) & (arr > 0), arr, 0).astype(np.float32)
+            _atomic(self.root / sub / f"{s.name}.npy", lambda f, a=arr: np.save(f, a))
+        if s.intrinsics is not None:
+            _atomic(self.root / "intrinsics" / f"{s.name}.txt", lambda f: np.savetxt(f, np.asarray(s.intrinsics, np.float64)))
+        self.count += 1
+        self.points.append(int((s.sparse > 0).sum()))
+
+    def close(self) -> dict:
+        pts = np.asarray(self.points or [0])
+        self.meta.update(count=self.count, sparse_points={"min": int(pts.min()), "median": float(np.median(pts)),
+                                                          "max": int(pts.max())})
+        _atomic(self.root / "meta.json", lambda f: f.write(json.dumps(self.meta, indent=2).encode()))
+        return self.meta
+
+
+class EvalSet:
+    """Reads a prepared folder: ``names``, ``meta`` and ``load(name) -> Sample``."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        meta = self.root / "meta.json"
+        if not meta.is_file():
+            raise LayoutError(f"{self.root} is not a prepared evaluation folder (no meta.json): "
+                              "run python -m eval.prepare first")
+        self.meta = json.loads(meta.read_text())
+        self.names = sorted(p.stem for p in (self.root / "rgb").glob("*.png"))
+        if not self.names:
+            raise LayoutError(f"{self.root / 'rgb'} holds no images")
+        for sub in ("sparse", "gt"):
+            missing = [n for n in self.names if not (self.root / sub / f"{n}.npy").is_file()]
+            if missing:
+                raise LayoutError(f"{len(missing)} image(s) have no {sub}/<name>.npy, e.g. {self.root / sub / missing[0]}.npy")
+
+    @property
+    def dataset(self) -> str:
+        return self.meta.get("dataset", self.root.name)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def load(self, name: str) -> Sample:
+        rgb = np.asarray(Image.open(self.root / "rgb" / f"{name}.png").convert("RGB"))
+        sparse = np.load(self.root / "sparse" / f"{name}.npy").astype(np.float32)
+        gt = np.load(self.root / "gt" / f"{name}.npy").astype(np.float32)
+        if sparse.shape != rgb.shape[:2] or gt.shape != rgb.shape[:2]:
+            raise LayoutError(f"{name}: rgb {rgb.shape[:2]}, sparse {sparse.shape}, gt {gt.shape} differ in size")
+        k = self.root / "intrinsics" / f"{name}.txt"
+        return Sample(name, rgb, sparse, gt, np.loadtxt(k) if k.is_file() else None)

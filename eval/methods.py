@@ -1,0 +1,34 @@
+"""What ``eval.run`` can evaluate: ``method(rgb [H, W, 3] uint8, sparse [H, W] metres) -> [H, W] metres``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ssd_jax.interpolation import barycentric_interpolate
+
+
+class Interpolation:
+    """Barycentric interpolation inside the Delaunay triangulation of the points, 0 outside the hull."""
+
+    name = "interpolation"
+
+    def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
+        return barycentric_interpolate(sparse)
+
+
+class SSD:
+    """Marigold-SSD from an inference checkpoint (``python -m convert`` or ``train.run``'s export)."""
+
+    def __init__(self, checkpoint: str | Path, dtype: str = "float32", processing_resolution: int = 768):
+        from ssd_jax import compile_cache
+        from ssd_jax.pipeline import Pipeline
+
+        compile_cache.enable()
+        self.pipeline = Pipeline.from_checkpoint(checkpoint, dtype=dtype, processing_resolution=processing_resolution)
+        self.name = f"ssd:{Path(checkpoint).resolve().name}"
+        self.config = {"checkpoint": str(Path(checkpoint).resolve()), "dtype": dtype}
+
+    def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
+        return self.pipeline(rgb, sparse)

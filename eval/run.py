@@ -1,0 +1,182 @@
+"""Evaluate a checkpoint or the interpolation baseline on a prepared benchmark folder.
+
+    python -m eval.run --data data/nyu --checkpoint ckpt/ --out results/nyu_ssd
+    python -m eval.run --data data/nyu --method interpolation --out results/nyu_interp
+    python -m eval.run --data data/kitti --checkpoint ckpt/ --out results/kitti_sweep --num-points 100,500,5000
+
+Metrics are per-image MAE and RMSE in metres over ``gt > 0`` at the prepared (GT) resolution,
+averaged over images, plus the figures pooled over all pixels. The processing resolution comes
+from the folder's ``meta.json`` (the protocol's) unless ``--processing-resolution`` is given.
+``--num-points`` re-samples the condition from valid GT at each count (seed 2024) instead of using
+the prepared sparse maps. Writes into ``--out``: ``results.csv`` (one row per image and setting,
+appended as it goes: running the same command again resumes), ``summary.json``, ``table.md``
+(the paper's Table 2 layout) and, for a sweep, ``sweep.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ssd_jax.metrics import mae_rmse
+
+from .layout import EvalSet, LayoutError
+from .methods import SSD, Interpolation
+from .results import (
+    STORED,
+    RowWriter,
+    read_rows,
+    setting_order,
+    summarize,
+    sweep_curve,
+    sweep_plot,
+    table2,
+)
+from .sampling import SEED, sparse_from_gt
+
+log = logging.getLogger("eval")
+
+
+def parse_points(text: str | None) -> list[str]:
+    if not text:
+        return [STORED]
+    try:
+        counts = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"error: --num-points takes comma-separated integers, got {text!r}") from None
+    if not counts or min(counts) < 1:
+        raise SystemExit(f"error: --num-points needs positive counts, got {text!r}")
+    return [str(k) for k in dict.fromkeys(counts)]
+
+
+def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray) -> dict:
+    """One prediction and its metrics; a prediction that fails is recorded (NaN + the reason)."""
+    t0 = time.perf_counter()
+    try:
+        pred = np.asarray(method(rgb, sparse))
+        error = ""
+    except ValueError as e:  # e.g. ssd_jax.pipeline.InputError: too few points
+        pred, error = None, f"{type(e).__name__}: {e}"
+    latency = time.perf_counter() - t0
+    if pred is None:
+        mae, rmse, n = float("nan"), float("nan"), int((gt > 0).sum())
+    else:
+        mae, rmse, n = mae_rmse(pred, gt)
+        if n and not np.isfinite(mae):
+            error = "non-finite prediction on valid GT pixels"
+        elif n == 0:
+            error = "no valid GT pixel"
+    return {"mae": mae, "rmse": rmse, "n_pixels": n, "latency_s": latency, "error": error}
+
+
+def run_config(args, evalset: EvalSet, method_name: str, resolution: int) -> dict:
+    """What identifies a run: resuming with a different one would mix results."""
+    return {"data": str(Path(args.data).resolve()), "dataset": evalset.dataset, "method": method_name,
+            "checkpoint": str(Path(args.checkpoint).resolve()) if args.checkpoint else None,
+            "dtype": args.dtype if args.checkpoint else None, "processing_resolution": resolution,
+            "seed": SEED}
+
+
+def write_outputs(out: Path, config: dict, rows: list[dict], total: int) -> dict:
+    settings = summarize(rows)
+    summary = {**config, "complete": len(rows) >= total,
+               "settings": {s: settings[s] for s in setting_order(settings)}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    entries = [{"method": config["method"], "dataset": config["dataset"], "summary": v,
+                "label": "" if s == STORED else f"({s} pts)"} for s, v in summary["settings"].items()]
+    (out / "table.md").write_text(table2(entries))
+    curve = sweep_curve(summary)
+    if curve:
+        sweep_plot(out / "sweep.png", {config["method"]: curve}, config["dataset"])
+    return summary
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m eval.run", description=__doc__.split("\n")[0])
+    ap.add_argument("--data", required=True, type=Path, help="a folder written by python -m eval.prepare")
+    which = ap.add_mutually_exclusive_group(required=True)
+    which.add_argument("--checkpoint", type=Path, help="an inference checkpoint (Marigold-SSD)")
+    which.add_argument("--method", choices=["interpolation"], help="a baseline instead of a checkpoint")
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--processing-resolution", type=int, help="longer side in pixels, 0 = native (default: the protocol's)")
+    ap.add_argument("--num-points", help="sparsity sweep: comma-separated point counts, e.g. 100,500,5000")
+    ap.add_argument("--limit", type=int, help="only the first M images (sorted by name)")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype of the checkpoint")
+    ap.add_argument("--name", help="method name in the tables (default: ssd:<checkpoint folder> or the baseline's)")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+
+    try:
+        evalset = EvalSet(args.data)
+    except LayoutError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if args.checkpoint is not None and not args.checkpoint.exists():
+        print(f"error: checkpoint {args.checkpoint} does not exist", file=sys.stderr)
+        return 2
+    resolution = evalset.meta.get("processing_resolution", 768) if args.processing_resolution is None else args.processing_resolution
+    name = args.name or (f"ssd:{args.checkpoint.resolve().name}" if args.checkpoint else args.method)
+    config = run_config(args, evalset, name, resolution)
+    settings = parse_points(args.num_points)
+    names = evalset.names[: args.limit] if args.limit else evalset.names
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    run_file = args.out / "run.json"
+    if run_file.is_file():
+        before = json.loads(run_file.read_text())
+        diff = {k: (before.get(k), v) for k, v in config.items() if before.get(k) != v}
+        if diff:
+            print(f"error: {args.out} holds results of a different run ({', '.join(f'{k}: {a!r} -> {b!r}' for k, (a, b) in diff.items())}); "
+                  "use another --out", file=sys.stderr)
+            return 2
+    run_file.write_text(json.dumps(config, indent=2))
+
+    wanted = {(s, n) for s in settings for n in names}
+    rows = [r for r in read_rows(args.out / "results.csv")]
+    done = {(r["setting"], r["name"]) for r in rows}
+    todo = [n for n in names if any((s, n) not in done for s in settings)]
+    if done & wanted:
+        log.info("resuming: %d of %d results already in %s", len(done & wanted), len(wanted), args.out / "results.csv")
+
+    if todo:
+        method = SSD(args.checkpoint, args.dtype, resolution) if args.checkpoint else Interpolation()
+        writer = RowWriter(args.out / "results.csv", rows)
+        bar = tqdm(total=len(wanted), initial=len(done & wanted), desc=f"{name} on {evalset.dataset}", unit="img",
+                   disable=args.no_progress)
+        try:
+            for n in todo:
+                s = evalset.load(n)
+                for setting in settings:
+                    if (setting, n) in done:
+                        continue
+                    sparse = s.sparse if setting == STORED else sparse_from_gt(s.gt, int(setting), SEED)
+                    row = {"setting": setting, "name": n, "num_points": int((sparse > 0).sum()),
+                           **evaluate_one(method, s.rgb, sparse, s.gt)}
+                    writer.write(row)
+                    rows.append(row)
+                    bar.update(1)
+                    bar.set_postfix(mae=f"{row['mae']:.3f}")
+        finally:
+            bar.close()
+            writer.close()
+
+    summary = write_outputs(args.out, config, [r for r in rows if (r["setting"], r["name"]) in wanted], len(wanted))
+    print((args.out / "table.md").read_text())
+    for s, v in summary["settings"].items():
+        bad = f", {len(v['not_evaluated'])} not evaluated: {', '.join(list(v['not_evaluated'])[:5])}" if v["not_evaluated"] else ""
+        print(f"{s}: {v['evaluated']}/{v['images']} images, MAE {v['mae']:.4f} RMSE {v['rmse']:.4f} m "
+              f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), latency median {v['latency_median_s'] * 1e3:.1f} ms "
+              f"(first {v['latency_first_s'] * 1e3:.0f} ms){bad}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

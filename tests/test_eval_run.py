@@ -1,0 +1,162 @@
+"""Metrics, the interpolation baseline, eval.run end to end (checkpoint and baseline), resume, reports."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from convert.__main__ import main as convert_main
+from convert.make_random import make_random_pipeline
+from eval.prepare import main as prepare_main
+from eval.report import main as report_main
+from eval.results import summarize
+from eval.run import main as run_main
+from ssd_jax.interpolation import barycentric_interpolate
+from ssd_jax.metrics import mae_rmse
+
+
+def test_metrics_equal_hand_computed_values():
+    gt = np.array([[1.0, 2.0], [0.0, 4.0]])
+    pred = np.array([[1.5, 1.0], [9.0, 4.0]])  # errors 0.5, -1, (ignored: gt 0), 0
+    mae, rmse, n = mae_rmse(pred, gt)
+    assert n == 3 and mae == pytest.approx(0.5) and rmse == pytest.approx(math.sqrt(1.25 / 3))
+    assert all(math.isnan(x) for x in mae_rmse(pred, np.zeros((2, 2)))[:2]) and mae_rmse(pred, np.zeros((2, 2)))[2] == 0
+    assert math.isnan(mae_rmse(np.full((2, 2), np.nan), gt)[0])
+    with pytest.raises(ValueError, match="shape"):
+        mae_rmse(pred, gt[:1])
+
+
+def test_summary_averages_per_image_and_reports_empty_gt():
+    rows = [{"setting": "stored", "name": "a", "num_points": 5, "mae": 1.0, "rmse": 2.0, "n_pixels": 10, "latency_s": 0.5, "error": ""},
+            {"setting": "stored", "name": "b", "num_points": 5, "mae": 3.0, "rmse": 4.0, "n_pixels": 30, "latency_s": 0.1, "error": ""},
+            {"setting": "stored", "name": "c", "num_points": 0, "mae": float("nan"), "rmse": float("nan"), "n_pixels": 0,
+             "latency_s": 0.1, "error": "no valid GT pixel"}]
+    s = summarize(rows)["stored"]
+    assert s["images"] == 3 and s["evaluated"] == 2 and s["not_evaluated"] == {"c": "no valid GT pixel"}
+    assert s["mae"] == pytest.approx(2.0) and s["rmse"] == pytest.approx(3.0)  # mean over images
+    assert s["pooled_mae"] == pytest.approx((10 + 90) / 40)
+    assert s["pooled_rmse"] == pytest.approx(math.sqrt((4 * 10 + 16 * 30) / 40))
+    assert s["latency_first_s"] == 0.5 and s["latency_median_s"] == pytest.approx(0.1)
+
+
+def test_interpolation_reproduces_a_plane_inside_the_hull_and_zero_outside():
+    h, w = 40, 50
+    yy, xx = np.mgrid[0:h, 0:w]
+    plane = 2.0 + 0.05 * yy + 0.03 * xx
+    sparse = np.zeros((h, w))
+    for y, x in [(5, 5), (5, 40), (35, 8), (30, 44), (20, 25), (12, 30)]:
+        sparse[y, x] = plane[y, x]
+    dense = barycentric_interpolate(sparse)
+    from scipy.spatial import Delaunay
+
+    inside = Delaunay(np.argwhere(sparse > 0)).find_simplex(np.stack([yy.ravel(), xx.ravel()], 1)).reshape(h, w) >= 0
+    assert inside.sum() > 500 and (~inside).sum() > 200
+    np.testing.assert_allclose(dense[inside], plane[inside], rtol=1e-5)
+    assert np.all(dense[~inside] == 0)
+    line = np.zeros((h, w))
+    line[5, [3, 20, 41]] = [2.0, 3.0, 4.0]
+    assert np.all(barycentric_interpolate(line) == 0)  # collinear points span no triangle
+    assert np.all(barycentric_interpolate(np.where(yy + xx == 0, 1.0, 0.0)) == 0)  # fewer than 3 points
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("eval")
+    make_random_pipeline(d / "src", tiny=True, conditional_decoder=True)
+    assert convert_main(["--src", str(d / "src"), "--out", str(d / "ckpt")]) == 0
+    assert prepare_main(["--dataset", "synthetic", "--out", str(d / "data"), "--count", "4", "--size", "48x64"]) == 0
+    return d
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_eval_run_checkpoint_and_interpolation_end_to_end_with_report(setup, tmp_path):
+    d = setup
+    ssd, interp = tmp_path / "ssd", tmp_path / "interp"
+    assert run_main(["--data", str(d / "data"), "--checkpoint", str(d / "ckpt"), "--out", str(ssd),
+                     "--processing-resolution", "64", "--no-progress"]) == 0
+    assert run_main(["--data", str(d / "data"), "--method", "interpolation", "--out", str(interp), "--no-progress"]) == 0
+    for out in (ssd, interp):
+        rows = _rows(out / "results.csv")
+        assert len(rows) == 4 and {r["setting"] for r in rows} == {"stored"}
+        assert all(int(r["num_points"]) == 500 for r in rows) and all(float(r["latency_s"]) > 0 for r in rows)
+        summary = json.loads((out / "summary.json").read_text())
+        st = summary["settings"]["stored"]
+        assert summary["complete"] and st["evaluated"] == 4 and st["mae"] > 0 and st["rmse"] >= st["mae"]
+        assert st["mae"] == pytest.approx(np.mean([float(r["mae"]) for r in rows]))
+        table = (out / "table.md").read_text()
+        assert "| Method | Synthetic MAE ↓ | RMSE ↓ |" in table and f"{st['mae']:.3f}" in table
+    # The per-image figures are what the metric gives on the saved prediction of the baseline.
+    from eval.layout import EvalSet
+
+    es = EvalSet(d / "data")
+    s = es.load(es.names[0])
+    mae, rmse, _ = mae_rmse(barycentric_interpolate(s.sparse), s.gt)
+    row = _rows(interp / "results.csv")[0]
+    assert float(row["mae"]) == pytest.approx(mae) and float(row["rmse"]) == pytest.approx(rmse)
+
+    sweep = tmp_path / "interp_sweep"
+    assert run_main(["--data", str(d / "data"), "--method", "interpolation", "--out", str(sweep),
+                     "--num-points", "20,100", "--no-progress"]) == 0
+    rows = _rows(sweep / "results.csv")
+    assert sorted(int(r["num_points"]) for r in rows) == [20] * 4 + [100] * 4
+    img = np.asarray(Image.open(sweep / "sweep.png"))
+    assert img.ndim == 3 and img.shape[0] > 100
+    s20 = json.loads((sweep / "summary.json").read_text())["settings"]
+    assert s20["20"]["mae"] > s20["100"]["mae"]  # more points, better interpolation
+
+    ssd_sweep = tmp_path / "ssd_sweep"
+    assert run_main(["--data", str(d / "data"), "--checkpoint", str(d / "ckpt"), "--out", str(ssd_sweep), "--num-points",
+                     "20,100", "--processing-resolution", "64", "--no-progress", "--limit", "2"]) == 0
+    assert report_main([str(ssd), str(interp), str(sweep), str(ssd_sweep), "--out", str(tmp_path / "report")]) == 0
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "| ssd:ckpt |" in report and "| interpolation |" in report and "Sparsity sweep: Synthetic" in report
+    assert (tmp_path / "report" / "sweep_synthetic.png").is_file()
+
+
+def test_eval_run_resumes_after_interruption(setup, tmp_path):
+    d = setup
+    out = tmp_path / "ssd"
+    args = ["--data", str(d / "data"), "--checkpoint", str(d / "ckpt"), "--out", str(out), "--processing-resolution", "64",
+            "--no-progress", "--num-points", "30,200"]
+    assert run_main(args) == 0
+    full = _rows(out / "results.csv")
+    assert len(full) == 8
+    # An interruption: two complete rows kept, the third cut off mid-line.
+    lines = (out / "results.csv").read_text().splitlines(keepends=True)
+    (out / "results.csv").write_text("".join(lines[:3]) + lines[3][:12])
+    assert run_main(args) == 0
+    again = _rows(out / "results.csv")
+    assert len(again) == 8
+    key = lambda r: (r["setting"], r["name"])
+    assert {key(r): (r["mae"], r["rmse"]) for r in again} == {key(r): (r["mae"], r["rmse"]) for r in full}
+    assert [key(r) for r in again[:2]] == [key(r) for r in full[:2]]  # kept rows were not redone
+    # A different run into the same folder is refused, results kept.
+    assert run_main(["--data", str(d / "data"), "--method", "interpolation", "--out", str(out), "--no-progress"]) == 2
+    assert len(_rows(out / "results.csv")) == 8
+
+
+def test_eval_run_records_images_without_gt_and_bad_input(setup, tmp_path, capsys):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(setup / "data", data)
+    names = sorted(p.stem for p in (data / "gt").glob("*.npy"))
+    np.save(data / "gt" / f"{names[0]}.npy", np.zeros((48, 64), np.float32))  # no valid GT
+    np.save(data / "sparse" / f"{names[1]}.npy", np.zeros((48, 64), np.float32))  # empty condition
+    out = tmp_path / "out"
+    assert run_main(["--data", str(data), "--checkpoint", str(setup / "ckpt"), "--out", str(out),
+                     "--processing-resolution", "64", "--no-progress"]) == 0
+    st = json.loads((out / "summary.json").read_text())["settings"]["stored"]
+    assert st["images"] == 4 and st["evaluated"] == 2
+    assert st["not_evaluated"][names[0]] == "no valid GT pixel"
+    assert "valid point" in st["not_evaluated"][names[1]]
+    assert "2 not evaluated" in capsys.readouterr().out
+    assert run_main(["--data", str(tmp_path / "nowhere"), "--method", "interpolation", "--out", str(out)]) == 2
+    assert "eval.prepare" in capsys.readouterr().err
