@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import jax
 import numpy as np
@@ -50,7 +51,7 @@ class SSDConfig:
                 "scheduler": self.scheduler.to_dict(), "timestep": self.timestep}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "SSDConfig":
+    def from_dict(cls, d: Mapping[str, Any]) -> SSDConfig:
         return cls(VAEConfig.from_diffusers(d["vae"]), UNetConfig.from_diffusers(d["unet"]),
                    SchedulerConfig.from_diffusers(d["scheduler"]), int(d["timestep"]))
 

@@ -28,7 +28,7 @@ At each level ``f = f_D + fusion.{level}(concat(f_D, f_F))`` with a zero-initial
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import flax.linen as nn
 import jax

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 # Keys diffusers writes that do not change the computation.
 _METADATA_KEYS = frozenset({"_class_name", "_diffusers_version", "_name_or_path", "_use_default_values"})
@@ -94,7 +95,7 @@ class VAEConfig:
             raise ConfigError(f"VAE block_out_channels {self.block_out_channels} not divisible by norm_num_groups")
 
     @classmethod
-    def from_diffusers(cls, raw: Mapping[str, Any]) -> "VAEConfig":
+    def from_diffusers(cls, raw: Mapping[str, Any]) -> VAEConfig:
         return _parse(cls, raw, cls._FIXED, cls.CLASS_NAME, "VAE")
 
     def to_diffusers(self) -> dict[str, Any]:
@@ -205,7 +206,7 @@ class UNetConfig:
         return _as_tuple(self.transformer_layers_per_block, len(self.block_out_channels), "transformer_layers_per_block")
 
     @classmethod
-    def from_diffusers(cls, raw: Mapping[str, Any]) -> "UNetConfig":
+    def from_diffusers(cls, raw: Mapping[str, Any]) -> UNetConfig:
         return _parse(cls, raw, cls._FIXED, cls.CLASS_NAME, "UNet")
 
     def to_diffusers(self) -> dict[str, Any]:

@@ -7,7 +7,8 @@ dtype. Normalisation statistics are always computed in float32.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax

@@ -18,8 +18,9 @@ import dataclasses
 import functools
 import logging
 import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -221,7 +222,7 @@ class Pipeline:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, dtype: Any = jnp.float32,
-                        processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION) -> "Pipeline":
+                        processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION) -> Pipeline:
         params, config = load_checkpoint(path)
         return cls(params, config, dtype, processing_resolution)
 

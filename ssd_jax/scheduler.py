@@ -7,7 +7,8 @@ Marigold-E2E: DDIM-style config, ``scaled_linear`` betas 0.00085..0.012 over 100
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -42,7 +43,7 @@ class SchedulerConfig:
                               f"(supported: {', '.join(PREDICTION_TYPES)})")
 
     @classmethod
-    def from_diffusers(cls, raw: Mapping[str, Any]) -> "SchedulerConfig":
+    def from_diffusers(cls, raw: Mapping[str, Any]) -> SchedulerConfig:
         fields = {f.name for f in dataclasses.fields(cls)}
         kwargs = {}
         for key, value in raw.items():

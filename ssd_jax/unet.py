@@ -8,7 +8,7 @@ told the size of the skip connection it meets.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -17,7 +17,15 @@ import jax.numpy as jnp
 from .attention import Transformer2DModel
 from .configs import UNetConfig
 from .embeddings import TimestepEmbedding, timestep_embedding
-from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv, remat_if
+from .layers import (
+    Downsample2D,
+    Dtype,
+    GroupNorm,
+    ResnetBlock2D,
+    Upsample2D,
+    conv,
+    remat_if,
+)
 
 
 class DownBlock(nn.Module):

@@ -13,7 +13,15 @@ import jax.numpy as jnp
 
 from .attention import Attention
 from .configs import VAEConfig
-from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv, remat_if
+from .layers import (
+    Downsample2D,
+    Dtype,
+    GroupNorm,
+    ResnetBlock2D,
+    Upsample2D,
+    conv,
+    remat_if,
+)
 
 VAE_EPS = 1e-6
 

@@ -5,13 +5,23 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
+from helpers import rel_err
 
 from convert import reference_configs as rc
 from convert.torch_conditional_decoder import TorchConditionalDecoder
-from convert.torch_models import build_diffusers_model, randomize_vectors_, state_dict_numpy, to_nchw, to_nhwc
+from convert.torch_models import (
+    build_diffusers_model,
+    randomize_vectors_,
+    state_dict_numpy,
+    to_nchw,
+    to_nhwc,
+)
 from convert.weights import torch_to_flax
-from helpers import rel_err
-from ssd_jax.conditional_decoder import ConditionalDecoder, condition_input, conditional_decoder_from_vae
+from ssd_jax.conditional_decoder import (
+    ConditionalDecoder,
+    condition_input,
+    conditional_decoder_from_vae,
+)
 from ssd_jax.configs import config_from_dict
 from ssd_jax.modeling import build_module, param_shapes
 

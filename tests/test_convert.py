@@ -8,14 +8,19 @@ import numpy as np
 import pytest
 import torch
 from flax import traverse_util
+from helpers import rel_err
 from safetensors.numpy import load_file, save_file
 
 from convert import reference_configs as rc
 from convert.diffusers_models import load_model, save_model
 from convert.safetensors_io import CheckpointFormatError
-from convert.torch_models import build_diffusers_model, state_dict_numpy, to_nchw, to_nhwc
+from convert.torch_models import (
+    build_diffusers_model,
+    state_dict_numpy,
+    to_nchw,
+    to_nhwc,
+)
 from convert.weights import CheckpointMismatchError, flax_to_torch, torch_to_flax
-from helpers import rel_err
 from ssd_jax.configs import ConfigError
 from ssd_jax.modeling import build_module, param_shapes
 

@@ -9,11 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
+from helpers import rel_err
 
 from convert import reference_configs as rc
 from convert.diffusers_models import load_model
 from convert.torch_models import build_diffusers_model, to_nchw, to_nhwc
-from helpers import rel_err
 from ssd_jax.modeling import build_module
 
 TOL = 1e-4

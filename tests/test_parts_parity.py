@@ -9,15 +9,23 @@ from diffusers.models.attention_processor import Attention as TorchAttention
 from diffusers.models.downsampling import Downsample2D as TorchDownsample
 from diffusers.models.embeddings import get_timestep_embedding
 from diffusers.models.resnet import ResnetBlock2D as TorchResnet
-from diffusers.models.transformers.transformer_2d import Transformer2DModel as TorchTransformer2D
+from diffusers.models.transformers.transformer_2d import (
+    Transformer2DModel as TorchTransformer2D,
+)
 from diffusers.models.upsampling import Upsample2D as TorchUpsample
 from flax import traverse_util
+from helpers import port, rel_err
 
 from convert.torch_models import randomize_vectors_, to_nchw, to_nhwc
-from helpers import port, rel_err
 from ssd_jax.attention import Attention, Transformer2DModel, dot_product_attention
 from ssd_jax.embeddings import timestep_embedding
-from ssd_jax.layers import Downsample2D, GroupNorm, ResnetBlock2D, Upsample2D, nearest_resize
+from ssd_jax.layers import (
+    Downsample2D,
+    GroupNorm,
+    ResnetBlock2D,
+    Upsample2D,
+    nearest_resize,
+)
 
 TOL = 1e-5
 rng = np.random.default_rng(0)

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
-from diffusers import AutoencoderKL as TorchVAE, UNet2DConditionModel as TorchUNet
+from diffusers import AutoencoderKL as TorchVAE
+from diffusers import UNet2DConditionModel as TorchUNet
 
 from convert.make_random import make_random_pipeline
 from convert.pipeline_folder import import_pipeline

@@ -6,7 +6,11 @@ from PIL import Image
 
 from train.data.datasets import DataError, Hypersim, VirtualKITTI2
 from train.data.loader import sample_sparse, training_iterator
-from train.data.synthetic import render_scene, write_hypersim_layout, write_vkitti_layout
+from train.data.synthetic import (
+    render_scene,
+    write_hypersim_layout,
+    write_vkitti_layout,
+)
 
 
 @pytest.fixture(scope="module")

@@ -104,8 +104,8 @@ DP_SCRIPT = textwrap.dedent("""
     jax.config.update("jax_default_matmul_precision", "highest")
     from train.config import PRESETS, apply_overrides
     from train.run import build_model, param_shardings
-    from train.step import split_params
-    from train.optim import make_optimizer
+    from ssd_jax.training import split_params
+    from ssd_jax.optim import make_optimizer
     from ssd_jax.pipeline import SSDModel
     assert jax.device_count() == 2, jax.devices()
     cfg = apply_overrides(PRESETS["demo"], ["accumulation=1", "micro_batch=2", "warmup_steps=0"])
@@ -118,7 +118,7 @@ DP_SCRIPT = textwrap.dedent("""
     batch = {"rgb": rng.uniform(-1, 1, (B, H, W, 3)).astype(np.float32), "depth": depth,
              "valid": rng.uniform(size=(B, H, W)) < 0.95, "sparse": rng.uniform(size=(B, H, W)) < 0.05}
     results, grads = {}, {}
-    from train.step import loss_fn
+    from ssd_jax.training import loss_fn
     for name, devices, shard in (("one", jax.devices()[:1], False), ("two", jax.devices(), False),
                                  ("two_sharded", jax.devices(), True)):
         mesh = jax.make_mesh((len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices)

@@ -8,18 +8,23 @@ import pytest
 import torch
 
 from convert import reference_configs as rc
-from convert.torch_conditional_decoder import TorchConditionalDecoder
-from convert.torch_models import build_diffusers_model, randomize_vectors_, state_dict_numpy
-from convert.torch_pipeline import TorchSSD
-from convert.weights import flax_to_torch, torch_to_flax
 from convert.pipeline_folder import conditional_decoder_shapes
+from convert.torch_conditional_decoder import TorchConditionalDecoder
+from convert.torch_models import (
+    build_diffusers_model,
+    randomize_vectors_,
+    state_dict_numpy,
+)
+from convert.torch_pipeline import TorchSSD
+from convert.torch_training import torch_loss
+from convert.weights import flax_to_torch, torch_to_flax
 from ssd_jax.checkpoint import SSDConfig
 from ssd_jax.configs import config_from_dict
 from ssd_jax.modeling import param_shapes
+from ssd_jax.optim import iter_exponential, make_optimizer
 from ssd_jax.pipeline import SSDModel
+from ssd_jax.training import make_train_step
 from train.config import TrainConfig
-from train.optim import iter_exponential, make_optimizer
-from train.step import make_train_step
 
 
 class IterExponential:
@@ -44,7 +49,7 @@ class IterExponential:
 def test_schedule_matches_iter_exponential(total, warmup):
     ref = IterExponential(total, 0.01, warmup)
     ours = jax.jit(iter_exponential(3e-5, total, 0.01, warmup))
-    steps = sorted(set(list(range(0, min(total, 300))) + list(range(0, total + 5, max(1, total // 200))) + [total - 1, total, total + 3]))
+    steps = sorted(set(list(range(min(total, 300))) + list(range(0, total + 5, max(1, total // 200))) + [total - 1, total, total + 3]))
     got = np.asarray(jax.vmap(ours)(jnp.asarray(steps)))
     want = 3e-5 * np.array([ref(s) for s in steps])
     np.testing.assert_allclose(got, want, rtol=2e-6, atol=1e-14)
@@ -60,32 +65,6 @@ def _batches(n, b, h, w, seed=0):
         out.append({"rgb": rng.uniform(-1, 1, (b, h, w, 3)).astype(np.float32), "depth": np.where(valid, depth, 0),
                     "valid": valid, "sparse": sparse})
     return out
-
-
-def torch_loss(ref: TorchSSD, batch) -> torch.Tensor:
-    """The loss of train.step written with torch ops (GT-percentile normalisation, L1 on valid)."""
-    depth, valid = torch.from_numpy(batch["depth"]), torch.from_numpy(batch["valid"])
-    sparse = torch.from_numpy(batch["sparse"]) & valid
-    target = torch.zeros_like(depth)
-    cond_c = torch.zeros_like(depth)
-    for i in range(depth.shape[0]):
-        v = depth[i][valid[i]]
-        lo, hi = torch.quantile(v, 0.02), torch.quantile(v, 0.98)
-        n = (2 * (depth[i] - lo) / torch.clamp(hi - lo, min=1e-6) - 1).clamp(-1, 1)
-        target[i] = torch.where(valid[i], n, 0.0)
-        cond_c[i] = torch.where(sparse[i], n, 0.0)
-    cond = torch.stack([cond_c, cond_c, cond_c, sparse.float()], 1)
-    rgb = torch.from_numpy(batch["rgb"]).permute(0, 3, 1, 2)
-    with torch.no_grad():
-        latent = ref.vae.encode(rgb).latent_dist.mean * ref.scaling
-    x_t = torch.zeros_like(latent)
-    emb = ref.text_embedding.expand(rgb.shape[0], -1, -1)
-    t = torch.full((rgb.shape[0],), 999, dtype=torch.long)
-    v = ref.unet(torch.cat([latent, x_t], 1), t, emb).sample
-    x0 = ref.alpha_bar ** 0.5 * x_t - (1 - ref.alpha_bar) ** 0.5 * v
-    pred = ref.decoder(x0 / ref.scaling, cond).mean(1).clamp(-1, 1)
-    vf = valid.float()
-    return (torch.abs(pred - target) * vf).sum() / vf.sum()
 
 
 def test_optimizer_step_matches_torch_adamw():

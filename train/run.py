@@ -22,7 +22,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from ssd_jax import compile_cache
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
@@ -31,15 +32,15 @@ from ssd_jax.configs import config_from_dict
 from ssd_jax.interpolation import barycentric_interpolate
 from ssd_jax.metrics import mae_rmse
 from ssd_jax.modeling import init_params
+from ssd_jax.optim import current_lrs, make_optimizer
 from ssd_jax.pipeline import SSDModel
+from ssd_jax.training import make_train_step, split_params
 
-from .config import PRESETS, TrainConfig, apply_overrides, to_dict
 from .checkpointing import TrainCheckpoints
+from .config import PRESETS, TrainConfig, apply_overrides, to_dict
 from .data.datasets import Hypersim, VirtualKITTI2
 from .data.loader import sample_sparse, training_iterator
 from .data.synthetic import write_hypersim_layout, write_vkitti_layout
-from .optim import current_lrs, make_optimizer
-from .step import make_train_step, split_params
 
 log = logging.getLogger("train")
 

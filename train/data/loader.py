@@ -9,7 +9,7 @@ bool [B, H, W] (dense GT), ``sparse`` bool [B, H, W] (the GT pixels given as the
 from __future__ import annotations
 
 import logging
-from typing import Sequence
+from collections.abc import Sequence
 
 import grain
 import numpy as np

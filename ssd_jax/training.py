@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from ssd_jax.conditional_decoder import condition_input
-from ssd_jax.normalize import normalize_depth
-from ssd_jax.pipeline import SSDModel
+from .conditional_decoder import condition_input
+from .normalize import normalize_depth
+from .pipeline import SSDModel
 
 # A batch: rgb [B, H, W, 3] float32 in [-1, 1]; depth [B, H, W] metres; valid [B, H, W] bool
 # (dense GT); sparse [B, H, W] bool (the GT pixels given as the condition).

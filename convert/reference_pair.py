@@ -1,0 +1,54 @@
+"""The same random-weight Marigold-SSD in torch (diffusers + torch D_C) and in Flax, in memory.
+
+For the timing benchmark (and anyone comparing the two): no download, no disk round trip.
+"""
+
+from __future__ import annotations
+
+import gc
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from ssd_jax.checkpoint import SSDConfig
+from ssd_jax.configs import config_from_dict
+from ssd_jax.modeling import param_shapes
+
+from .pipeline_folder import conditional_decoder_shapes
+from .torch_conditional_decoder import TorchConditionalDecoder
+from .torch_models import build_diffusers_model, randomize_vectors_, state_dict_numpy
+from .torch_pipeline import TorchSSD
+from .weights import torch_to_flax
+
+
+def half_width_unet(unet_config: Mapping) -> dict:
+    """The UNet's layout at half the channels (head dim 32): a quarter of the params, for
+    comparisons where two full optimizer states do not fit in memory."""
+    cfg = dict(unet_config)
+    cfg["block_out_channels"] = [c // 2 for c in unet_config["block_out_channels"]]
+    return cfg
+
+
+def reference_pair(vae_config: Mapping, unet_config: Mapping, seed: int = 0) -> tuple[TorchSSD, dict, SSDConfig]:
+    """``(torch model in eval mode, Flax params (numpy), SSDConfig)`` holding the same weights; D_C has
+    random (non-zero) fusion weights so the condition path does real work."""
+    vae_t = build_diffusers_model(dict(vae_config), seed)
+    unet_t = build_diffusers_model(dict(unet_config), seed + 1)
+    torch.manual_seed(seed + 2)
+    dc_t = TorchConditionalDecoder(dict(vae_config)).eval()
+    randomize_vectors_(dc_t, seed + 2)
+    with torch.no_grad():
+        for f in dc_t.fusion:
+            f.weight.normal_(0, 0.05)
+    vae_cfg, unet_cfg = config_from_dict(dict(vae_config)), config_from_dict(dict(unet_config))
+    config = SSDConfig(vae_cfg, unet_cfg)
+    emb = np.random.default_rng(seed).standard_normal((77, config.text_embedding_dim)).astype(np.float32)
+    vae_p = torch_to_flax(state_dict_numpy(vae_t), param_shapes(vae_cfg), what="VAE")
+    unet_p = torch_to_flax(state_dict_numpy(unet_t), param_shapes(unet_cfg), what="UNet")
+    gc.collect()
+    dc_p = torch_to_flax(state_dict_numpy(dc_t), conditional_decoder_shapes(vae_cfg), what="conditional decoder")
+    params = {"vae_encoder": {"encoder": vae_p["encoder"], "quant_conv": vae_p["quant_conv"]}, "unet": unet_p,
+              "conditional_decoder": dc_p, "text_embedding": emb}
+    ref = TorchSSD(vae_t, unet_t, dc_t, torch.from_numpy(emb), config.scheduler.alpha_bar(config.timestep)).eval()
+    return ref, params, config
