@@ -344,12 +344,15 @@ def compile_probe(h: int, w: int, unet: str) -> dict:
 
 def second_process(h: int, w: int, unet: str) -> dict:
     """Two fresh processes sharing one empty persistent cache: the second should not recompile."""
+    from ssd_jax import winograd
+
     runs = []
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, SSD_JAX_COMPILE_CACHE=cache)
         for _ in range(2):
             t0 = time.perf_counter()
-            r = subprocess.run([sys.executable, "-m", "eval.timing", "--compile-probe", f"{w}x{h}", "--unet", unet],
+            r = subprocess.run([sys.executable, "-m", "eval.timing", "--compile-probe", f"{w}x{h}", "--unet", unet,
+                                "--conv", winograd.conv_algorithm()],
                                env=env, capture_output=True, text=True, check=False)
             if r.returncode:
                 raise SystemExit(f"compile probe failed:\n{r.stderr[-3000:]}")
@@ -420,8 +423,13 @@ def main(argv=None) -> int:
     ap.add_argument("--remat", action="store_true", help="train step with rematerialisation (both frameworks)")
     ap.add_argument("--second-process", action="store_true", help="compile time in a fresh process, cold vs cached")
     ap.add_argument("--compile-probe", metavar="WxH", help=argparse.SUPPRESS)
+    ap.add_argument("--conv", choices=["auto", "direct", "winograd2", "winograd4"], default="auto",
+                    help="JAX 3x3 conv algorithm (ssd_jax.winograd; auto = Winograd F(4x4,3x3) for large fp32 convs on CPU)")
     ap.add_argument("--json", type=Path, default=Path("timing.json"))
     args = ap.parse_args(argv)
+    from ssd_jax import winograd
+
+    winograd.set_conv_algorithm(args.conv)
 
     if args.compile_probe:
         (h, w), = _sizes(args.compile_probe)
@@ -446,7 +454,7 @@ def main(argv=None) -> int:
     report = {"machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                           "cpu_count": os.cpu_count(), "jax_backend": jax.default_backend(),
                           "device": str(jax.devices()[0].device_kind), "jax": jax.__version__, "torch": torch.__version__,
-                          "torch_threads": torch.get_num_threads()},
+                          "torch_threads": torch.get_num_threads(), "jax_conv_algorithm": args.conv},
               "args": {k: str(v) for k, v in vars(args).items()}, "forward": [], "train": []}
     report["machine"]["matmul_peak_tflops"] = {d: matmul_peak(d) / 1e12 for d in dtypes}
     print(f"device: {report['machine']['device']} ({report['machine']['jax_backend']}), {os.cpu_count()} CPUs; "

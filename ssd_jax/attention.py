@@ -30,13 +30,27 @@ def _attention_block(q, k, v):
     return jnp.transpose(out, (0, 2, 1, 3)).astype(v.dtype)
 
 
+def _cudnn_attention(q, k, v):
+    """cuDNN's fused (flash) attention where a GPU offers it for these shapes and dtype, else None."""
+    if jax.default_backend() != "gpu" or q.dtype not in (jnp.bfloat16, jnp.float16):
+        return None
+    try:
+        return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+    except (ValueError, RuntimeError, NotImplementedError):  # e.g. head dim 512 of the VAE's attention
+        return None
+
+
 def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, query_chunk: int = QUERY_CHUNK) -> jax.Array:
     """Scaled dot-product attention, ``softmax(q k^T / sqrt(D)) v``.
 
-    q ``[B, Nq, H, D]``, k and v ``[B, Nk, H, D]`` -> ``[B, Nq, H, D]``. Queries beyond
+    q ``[B, Nq, H, D]``, k and v ``[B, Nk, H, D]`` -> ``[B, Nq, H, D]``. On a GPU with bf16/fp16
+    compute this is cuDNN's fused attention when it supports the shapes. Otherwise queries beyond
     ``query_chunk`` are processed in blocks (``lax.map``) so the logits never exceed
     ``B * H * query_chunk * Nk`` floats.
     """
+    fused = _cudnn_attention(q, k, v)
+    if fused is not None:
+        return fused
     b, nq, h, d = q.shape
     q = q * jnp.asarray(1.0 / math.sqrt(d), q.dtype)
     if nq <= query_chunk:

@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import winograd
+
 Dtype = Any
 
 
@@ -62,13 +64,15 @@ def remat_if(cls, flag: bool):
 
 def conv(features: int, kernel: int = 3, stride: int = 1, padding: int | str | None = None,
          dtype: Dtype = jnp.float32, name: str | None = None) -> nn.Conv:
-    """A torch-style Conv2d (symmetric zero padding ``kernel // 2`` unless given)."""
+    """A torch-style Conv2d (symmetric zero padding ``kernel // 2`` unless given); 3x3 stride-1
+    convs may take the Winograd path (``ssd_jax.winograd``)."""
     if padding is None:
         padding = kernel // 2
     if isinstance(padding, int):
         padding = ((padding, padding), (padding, padding))
     return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=padding,
-                   dtype=dtype, param_dtype=jnp.float32, name=name)
+                   dtype=dtype, param_dtype=jnp.float32, name=name,
+                   conv_general_dilated=winograd.conv_general_dilated)
 
 
 def dense(features: int, use_bias: bool = True, dtype: Dtype = jnp.float32, name: str | None = None) -> nn.Dense:

@@ -1,0 +1,130 @@
+"""Winograd 3x3 convolutions (Lavin & Gray 2016), a faster path for XLA on CPU.
+
+A stride-1, padding-1 3x3 convolution computed on ``m x m`` output tiles as
+``A^T [(G k G^T) . (B^T d B)] A``: the channel mixing becomes ``(m + 2)^2`` batched matmuls over
+the tiles, with 2.25x (F(2x2, 3x3)) or 4x (F(4x4, 3x3)) fewer multiplications than the direct
+convolution. The transforms are unrolled sums (zero coefficients skipped) that XLA fuses.
+fp32 error against the direct convolution: ~2e-6 (F2) and ~2e-5 (F4) relative to max |y|.
+
+:func:`conv_general_dilated` has the signature of ``jax.lax.conv_general_dilated`` and is what
+``ssd_jax.layers.conv`` hands to Flax: it takes the Winograd path for the 3x3 stride-1 float32
+convolutions that :func:`use_winograd` selects, and the direct convolution for everything else,
+so params and results keep their shapes and names.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+# Transform matrices (B^T, G, A^T) for F(m x m, 3 x 3), interpolation points 0, +-1, (+-2), inf.
+_MATRICES = {
+    2: (np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float64),
+        np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float64),
+        np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float64)),
+    4: (np.array([[4, 0, -5, 0, 1, 0], [0, -4, -4, 1, 1, 0], [0, 4, -4, -1, 1, 0], [0, -2, -1, 2, 1, 0],
+                  [0, 2, -1, -2, 1, 0], [0, 4, 0, -5, 0, 1]], np.float64),
+        np.array([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6], [1 / 24, 1 / 12, 1 / 6],
+                  [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]], np.float64),
+        np.array([[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]], np.float64)),
+}
+
+ALGORITHMS = ("auto", "direct", "winograd2", "winograd4")
+ENV = "SSD_JAX_CONV"  # overrides the default algorithm ("auto")
+_algorithm = os.environ.get(ENV, "auto")
+
+
+def set_conv_algorithm(name: str) -> None:
+    """``auto`` (Winograd for large fp32 3x3 convs on CPU, direct elsewhere), ``direct``,
+    ``winograd2`` or ``winograd4`` (every eligible conv). Read when a function is traced."""
+    global _algorithm
+    if name not in ALGORITHMS:
+        raise ValueError(f"conv algorithm must be one of {ALGORITHMS}, got {name!r}")
+    _algorithm = name
+
+
+def conv_algorithm() -> str:
+    return _algorithm
+
+
+@contextlib.contextmanager
+def conv_algorithm_scope(name: str):
+    """Trace with another algorithm inside the ``with`` block (e.g. ``direct`` for a reference)."""
+    before = _algorithm
+    set_conv_algorithm(name)
+    try:
+        yield
+    finally:
+        set_conv_algorithm(before)
+
+
+def _combine(coefficients, values):
+    """``sum_i c_i v_i`` skipping zeros and multiplying only where |c| != 1."""
+    out = None
+    for c, v in zip(coefficients, values):
+        if c == 0:
+            continue
+        term = v if c == 1 else (-v if c == -1 else v * np.asarray(c, v.dtype))
+        out = term if out is None else out + term
+    return out
+
+
+def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
+    """``[B, H, W, Cin]`` * ``[3, 3, Cin, Cout]`` (stride 1, zero padding 1) -> ``[B, H, W, Cout]``."""
+    bt, g, at = _MATRICES[m]
+    a = m + 2
+    b, h, w, c = x.shape
+    nh, nw = -(-h // m), -(-w // m)
+    xp = jnp.pad(x, ((0, 0), (1, m * nh + 1 - h), (1, m * nw + 1 - w), (0, 0)))
+    d = [[xp[:, i: i + m * nh: m, j: j + m * nw: m, :] for j in range(a)] for i in range(a)]
+    rows = [[_combine(bt[p], [d[i][j] for i in range(a)]) for p in range(a)] for j in range(a)]
+    v = [[_combine(bt[q], [rows[j][p] for j in range(a)]) for q in range(a)] for p in range(a)]
+    v = jnp.stack([v[p][q] for p in range(a) for q in range(a)], 0).reshape(a * a, b * nh * nw, c)
+    gk = jnp.asarray(g, kernel.dtype)
+    u = jnp.einsum("ai,ijcd,bj->abcd", gk, kernel, gk, precision=lax.Precision.HIGHEST).reshape(a * a, c, -1)
+    prod = jnp.einsum("tpc,tcd->tpd", v, u).reshape(a, a, b, nh, nw, -1)
+    cols = [[_combine(at[o], [prod[i, j] for i in range(a)]) for o in range(m)] for j in range(a)]
+    y = [[_combine(at[p], [cols[j][o] for j in range(a)]) for p in range(m)] for o in range(m)]
+    y = jnp.stack([jnp.stack([y[o][p] for p in range(m)], 3) for o in range(m)], 2)  # [B, nh, m, nw, m, C]
+    return y.reshape(b, m * nh, m * nw, -1)[:, :h, :w]
+
+
+def _tile(x_shape, kernel_shape) -> int | None:
+    """The Winograd tile for this conv under the current algorithm, or None for the direct conv."""
+    if _algorithm == "direct":
+        return None
+    if _algorithm in ("winograd2", "winograd4"):
+        return int(_algorithm[-1])
+    # auto: on CPU, where XLA's direct conv is the bottleneck, for convs big enough to gain
+    if jax.default_backend() != "cpu":
+        return None
+    _, h, w, c = x_shape
+    if c < 64 or h * w < 32 * 32:
+        return None
+    return 4
+
+
+def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                         dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
+                         preferred_element_type=None):
+    """``jax.lax.conv_general_dilated``, with the Winograd path for eligible 3x3 convs."""
+    eligible = (not isinstance(padding, str) and [tuple(p) for p in padding] == [(1, 1), (1, 1)]
+                and rhs.ndim == 4 and tuple(rhs.shape[:2]) == (3, 3) and tuple(window_strides) == (1, 1))
+    eligible = eligible and feature_group_count == 1 and batch_group_count == 1
+    eligible = eligible and all(d in (None, 1, (1, 1)) for d in (lhs_dilation, rhs_dilation))
+    eligible = eligible and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32
+    if eligible:
+        nhwc = lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
+        eligible = lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers) == nhwc
+    tile = _tile(lhs.shape, rhs.shape) if eligible else None
+    if tile is not None:
+        return winograd_conv3x3(lhs, rhs, tile)
+    return lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
+                                    rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
+                                    feature_group_count=feature_group_count, batch_group_count=batch_group_count,
+                                    precision=precision, preferred_element_type=preferred_element_type)

@@ -1,0 +1,77 @@
+"""Winograd 3x3 convolutions equal the direct convolution (values and gradients); dispatch rules."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax import lax
+
+from ssd_jax import winograd
+from ssd_jax.layers import conv
+
+
+def direct(x, k):
+    return lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def rel(a, b):
+    return float(jnp.abs(a - b).max() / jnp.abs(b).max())
+
+
+@pytest.mark.parametrize("m,bound", [(2, 5e-6), (4, 5e-5)])
+@pytest.mark.parametrize("shape,cout", [((1, 7, 5, 8), 16), ((2, 16, 16, 32), 24), ((1, 9, 13, 64), 64)])
+def test_winograd_equals_direct_conv(m, bound, shape, cout):
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((3, 3, shape[-1], cout)) / np.sqrt(9 * shape[-1]), jnp.float32)
+    y = winograd.winograd_conv3x3(x, k, m)
+    assert y.shape == (*shape[:3], cout)
+    assert rel(y, direct(x, k)) < bound
+    # Gradients with respect to the input and the kernel, through the transforms.
+    w = jnp.asarray(rng.standard_normal((*shape[:3], cout)), jnp.float32)
+    gx, gk = jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3(a, b, m) * w), (0, 1))(x, k)
+    rx, rk = jax.grad(lambda a, b: jnp.sum(direct(a, b) * w), (0, 1))(x, k)
+    assert rel(gx, rx) < bound and rel(gk, rk) < bound
+
+
+def test_a_wrong_transform_is_caught():
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.standard_normal((1, 8, 8, 8)), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((3, 3, 8, 8)), jnp.float32)
+    flipped = k[::-1, ::-1]  # correlation vs convolution: the classic mistake
+    assert rel(winograd.winograd_conv3x3(x, flipped, 4), direct(x, k)) > 0.1
+
+
+def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.standard_normal((1, 32, 32, 64)), jnp.float32)
+    layer = conv(64, 3, name="conv1")
+    params = layer.init(jax.random.PRNGKey(0), x)
+    assert set(params["params"]) == {"kernel", "bias"} and params["params"]["kernel"].shape == (3, 3, 64, 64)
+    with winograd.conv_algorithm_scope("direct"):
+        ref = layer.apply(params, x)
+        np.testing.assert_array_equal(ref, direct(x, params["params"]["kernel"]) + params["params"]["bias"])
+    for alg in ("winograd2", "winograd4", "auto"):  # auto on CPU: 64 channels at 32x32 qualify
+        with winograd.conv_algorithm_scope(alg):
+            y = layer.apply(params, x)
+        assert 0 < rel(y, ref) < 5e-5, alg
+    # Not eligible -> exactly the direct conv: bf16, stride 2, 1x1, and small convs under auto.
+    with winograd.conv_algorithm_scope("winograd4"):
+        xb = x.astype(jnp.bfloat16)
+        lb = conv(64, 3, dtype=jnp.bfloat16, name="c")
+        with winograd.conv_algorithm_scope("direct"):
+            want = lb.apply(params, xb)
+        np.testing.assert_array_equal(lb.apply(params, xb), want)
+        for layer2, inp in ((conv(8, 3, stride=2), x), (conv(8, 1), x)):
+            p2 = layer2.init(jax.random.PRNGKey(1), inp)
+            out = layer2.apply(p2, inp)
+            with winograd.conv_algorithm_scope("direct"):
+                np.testing.assert_array_equal(out, layer2.apply(p2, inp))
+    small = x[:, :8, :8, :16]
+    l3 = conv(16, 3)
+    p3 = l3.init(jax.random.PRNGKey(2), small)
+    with winograd.conv_algorithm_scope("direct"):
+        want = l3.apply(p3, small)
+    np.testing.assert_array_equal(l3.apply(p3, small), want)  # auto: 8x8x16 stays direct
+    with pytest.raises(ValueError, match="conv algorithm"):
+        winograd.set_conv_algorithm("fft")
