@@ -6,7 +6,7 @@ For the timing benchmark (and anyone comparing the two): no download, no disk ro
 from __future__ import annotations
 
 import gc
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 import torch

@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import jax
 import numpy as np
 
 
@@ -142,10 +143,20 @@ def matmul_peak(dtype: str, n: int = 4096) -> float:
 
 
 def _flops(compiled) -> float | None:
+    """FLOPs of a compiled (or lowered) function by XLA's cost analysis."""
     cost = compiled.cost_analysis()
     if isinstance(cost, (list, tuple)):
         cost = cost[0] if cost else {}
     return float(cost["flops"]) if cost and "flops" in cost else None
+
+
+def nominal_flops(fn, *args) -> float | None:
+    """The model's FLOPs with direct convolutions (Winograd executes fewer multiplications; the
+    achieved FLOP/s is quoted against this nominal count, as for torch), from the unoptimised HLO."""
+    from ssd_jax import winograd
+
+    with winograd.conv_algorithm_scope("direct"):
+        return _flops(jax.jit(fn).lower(*args))
 
 
 def _jax_memory(compiled) -> int | None:
@@ -195,7 +206,8 @@ def jax_forward(params, config, dtype: str, b: int, h: int, w: int) -> tuple[Run
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
-    info = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "flops": _flops(compiled),
+    info = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
+            "flops": nominal_flops(model.predict, params, rgb, sparse, valid, sparse, valid),
             "xla_memory_bytes": _jax_memory(compiled)}
     dev = jax.devices()[0]
     peak = (lambda: dev.memory_stats().get("peak_bytes_in_use")) if dev.platform != "cpu" else None
@@ -273,7 +285,8 @@ def jax_train(params, config, dtype: str, remat: bool, batch: dict) -> tuple[Run
         state["trainable"], state["opt"], m = compiled(state["trainable"], state["opt"], frozen, jb)
         jax.block_until_ready(m)
 
-    info = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "flops": _flops(compiled),
+    info = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
+            "flops": nominal_flops(make_train_step(model, tx), state["trainable"], state["opt"], frozen, jb),
             "xla_memory_bytes": _jax_memory(compiled)}
     dev = jax.devices()[0]
     peak = (lambda: dev.memory_stats().get("peak_bytes_in_use")) if dev.platform != "cpu" else None
@@ -473,6 +486,7 @@ def main(argv=None) -> int:
                     interleave(runners, args.warmup, repeats, cpu_mode)
                     rows = _collect(setting, b, runners, info)
                     report["forward"] += rows
+                    args.json.write_text(json.dumps(report, indent=2))  # partial results survive a crash
                     print_table(rows, f"forward {setting} (JAX compile {info['compile_s']:.1f} s, trace {info['trace_lower_s']:.1f} s)")
                     del jr, runners
         del ref, params
@@ -499,6 +513,7 @@ def main(argv=None) -> int:
             interleave(runners, args.warmup, repeats, cpu_mode)
             rows = _collect(setting, args.train_batch, runners, info)
             report["train"] += rows
+            args.json.write_text(json.dumps(report, indent=2))
             print_table(rows, f"{setting} (JAX compile {info['compile_s']:.1f} s)")
 
     if args.second_process:

@@ -94,6 +94,30 @@ def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     return y.reshape(b, m * nh, m * nw, -1)[:, :h, :w]
 
 
+@jax.custom_vjp
+def winograd_conv3x3_f4(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """F(4x4, 3x3) forward with the gradient of the F(2x2, 3x3) formulation.
+
+    Both compute the same convolution, so either's vjp is its gradient; F4's own autodiff
+    backward runs about 2x slower than F2's on XLA:CPU (its transforms have wider fan-in), so the
+    backward recomputes with F2: inference gets F4's speed, training F2's.
+    """
+    return winograd_conv3x3(x, kernel, 4)
+
+
+def _f4_fwd(x, kernel):
+    return winograd_conv3x3(x, kernel, 4), (x, kernel)
+
+
+def _f4_bwd(residuals, dy):
+    x, kernel = residuals
+    _, vjp = jax.vjp(lambda a, b: winograd_conv3x3(a, b, 2), x, kernel)
+    return vjp(dy)
+
+
+winograd_conv3x3_f4.defvjp(_f4_fwd, _f4_bwd)
+
+
 def _tile(x_shape, kernel_shape) -> int | None:
     """The Winograd tile for this conv under the current algorithm, or None for the direct conv."""
     if _algorithm == "direct":
@@ -122,8 +146,10 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
         nhwc = lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
         eligible = lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers) == nhwc
     tile = _tile(lhs.shape, rhs.shape) if eligible else None
-    if tile is not None:
-        return winograd_conv3x3(lhs, rhs, tile)
+    if tile == 4:
+        return winograd_conv3x3_f4(lhs, rhs)
+    if tile == 2:
+        return winograd_conv3x3(lhs, rhs, 2)
     return lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                     rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
                                     feature_group_count=feature_group_count, batch_group_count=batch_group_count,

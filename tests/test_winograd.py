@@ -75,3 +75,14 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
     np.testing.assert_array_equal(l3.apply(p3, small), want)  # auto: 8x8x16 stays direct
     with pytest.raises(ValueError, match="conv algorithm"):
         winograd.set_conv_algorithm("fft")
+
+
+def test_f4_forward_with_f2_gradient():
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((1, 12, 10, 16)), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((3, 3, 16, 8)) / 12, jnp.float32)
+    np.testing.assert_array_equal(winograd.winograd_conv3x3_f4(x, k), winograd.winograd_conv3x3(x, k, 4))
+    w = jnp.asarray(rng.standard_normal((1, 12, 10, 8)), jnp.float32)
+    got = jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3_f4(a, b) * w), (0, 1))(x, k)
+    want = jax.grad(lambda a, b: jnp.sum(direct(a, b) * w), (0, 1))(x, k)
+    assert all(rel(g, r) < 5e-6 for g, r in zip(got, want))
