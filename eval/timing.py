@@ -170,15 +170,24 @@ def _jax_memory(compiled) -> int | None:
 # ------------------------------------------------------------------------------------------ models
 
 
+def model_configs(unet: str) -> tuple[dict, dict]:
+    """diffusers configs (VAE, UNet): ``full`` SD2 VAE + Marigold UNet, ``half`` with the UNet at
+    half width, ``tiny`` the test configs (a smoke run of the harness, not a benchmark)."""
+    from convert import reference_configs as rc
+    from convert.reference_pair import half_width_unet
+
+    if unet == "tiny":
+        return rc.TINY_VAE, rc.TINY_UNET
+    return rc.SD2_VAE, (rc.MARIGOLD_UNET if unet == "full" else half_width_unet(rc.MARIGOLD_UNET))
+
+
 def build(unet: str, seed: int = 0):
     """(TorchSSD, jax params on device, SSDConfig) with the same weights."""
     import jax
 
-    from convert import reference_configs as rc
-    from convert.reference_pair import half_width_unet, reference_pair
+    from convert.reference_pair import reference_pair
 
-    unet_cfg = rc.MARIGOLD_UNET if unet == "full" else half_width_unet(rc.MARIGOLD_UNET)
-    ref, params, config = reference_pair(rc.SD2_VAE, unet_cfg, seed)
+    ref, params, config = reference_pair(*model_configs(unet), seed)
     params = jax.device_put(params)
     jax.block_until_ready(params)
     return ref, params, config
@@ -327,9 +336,7 @@ def compile_probe(h: int, w: int, unet: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from convert import reference_configs as rc
     from convert.pipeline_folder import conditional_decoder_shapes
-    from convert.reference_pair import half_width_unet
     from ssd_jax import compile_cache
     from ssd_jax.checkpoint import SSDConfig
     from ssd_jax.configs import config_from_dict
@@ -338,8 +345,8 @@ def compile_probe(h: int, w: int, unet: str) -> dict:
 
     t_start = time.perf_counter()
     compile_cache.enable()
-    vae_cfg = config_from_dict(rc.SD2_VAE)
-    unet_cfg = config_from_dict(rc.MARIGOLD_UNET if unet == "full" else half_width_unet(rc.MARIGOLD_UNET))
+    vae_raw, unet_raw = model_configs(unet)
+    vae_cfg, unet_cfg = config_from_dict(vae_raw), config_from_dict(unet_raw)
     config = SSDConfig(vae_cfg, unet_cfg)
     vae = param_shapes(vae_cfg)
     params = {"vae_encoder": {"encoder": vae["encoder"], "quant_conv": vae["quant_conv"]},
@@ -424,14 +431,15 @@ def main(argv=None) -> int:
     ap.add_argument("--batch-sizes", default="1", help="e.g. 1,2,4: images/s at each batch size")
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--repeats", type=int, help="timed calls per runner (default 3 on CPU, 20 on GPU)")
-    ap.add_argument("--unet", choices=["full", "half"], default="full", help="forward: the UNet (half = half width)")
+    ap.add_argument("--unet", choices=["full", "half", "tiny"], default="full",
+                    help="forward: the UNet (half = half width; tiny = the test configs, a smoke run)")
     ap.add_argument("--torch-layouts", default="nchw,channels_last")
     ap.add_argument("--no-torch", action="store_true", help="JAX only")
     ap.add_argument("--no-forward", action="store_true", help="skip the forward benchmark")
     ap.add_argument("--train", action="store_true", help="also time one optimizer step")
     ap.add_argument("--train-size", default="256x256")
     ap.add_argument("--train-batch", type=int, default=1)
-    ap.add_argument("--train-unet", choices=["full", "half"],
+    ap.add_argument("--train-unet", choices=["full", "half", "tiny"],
                     help="default: half on CPU (two full optimizer states do not fit in 24 GB), full on GPU")
     ap.add_argument("--remat", action="store_true", help="train step with rematerialisation (both frameworks)")
     ap.add_argument("--second-process", action="store_true", help="compile time in a fresh process, cold vs cached")
