@@ -12,8 +12,6 @@ from ssd_jax.interpolation import barycentric_interpolate
 class Interpolation:
     """Barycentric interpolation inside the Delaunay triangulation of the points, 0 outside the hull."""
 
-    name = "interpolation"
-
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
         return barycentric_interpolate(sparse)
 
@@ -27,8 +25,6 @@ class SSD:
 
         compile_cache.enable()
         self.pipeline = Pipeline.from_checkpoint(checkpoint, dtype=dtype, processing_resolution=processing_resolution)
-        self.name = f"ssd:{Path(checkpoint).resolve().name}"
-        self.config = {"checkpoint": str(Path(checkpoint).resolve()), "dtype": dtype}
 
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
         return self.pipeline(rgb, sparse)
