@@ -128,7 +128,6 @@ def interleave(runners: list[Runner], warmup: int, repeats: int, cpu: bool) -> N
 
 def matmul_peak(dtype: str, n: int = 4096) -> float:
     """FLOP/s of a large jitted matmul: a practical peak of this device for ``dtype``."""
-    import jax
     import jax.numpy as jnp
 
     a = jnp.ones((n, n), dtype)
@@ -183,7 +182,6 @@ def model_configs(unet: str) -> tuple[dict, dict]:
 
 def build(unet: str, seed: int = 0):
     """(TorchSSD, jax params on device, SSDConfig) with the same weights."""
-    import jax
 
     from convert.reference_pair import reference_pair
 
@@ -201,27 +199,34 @@ def forward_inputs(b: int, h: int, w: int, seed: int = 0, density: float = 0.01)
     return rgb, sparse, valid
 
 
+def compile_timed(jitted, fn, *args) -> tuple[object, dict]:
+    """Lower and compile ``jitted(*args)``, timing each phase apart, with XLA's FLOPs and memory
+    (``fn`` is the un-jitted function, for the nominal FLOP count)."""
+    t0 = time.perf_counter()
+    lowered = jitted.lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    return compiled, {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
+                      "flops": nominal_flops(fn, *args), "xla_memory_bytes": _jax_memory(compiled)}
+
+
+def jax_device_peak():
+    """A reader of the device allocator's peak (None on CPU, where the resident set is sampled)."""
+    dev = jax.devices()[0]
+    return (lambda: dev.memory_stats().get("peak_bytes_in_use")) if dev.platform != "cpu" else None
+
+
 def jax_forward(params, config, dtype: str, b: int, h: int, w: int) -> tuple[Runner, dict]:
-    import jax
     import jax.numpy as jnp
 
     from ssd_jax.pipeline import SSDModel
 
     model = SSDModel(config, dtype)
     rgb, sparse, valid = (jnp.asarray(x) for x in forward_inputs(b, h, w))
-    fn = jax.jit(model.predict)
-    t0 = time.perf_counter()
-    lowered = fn.lower(params, rgb, sparse, valid, sparse, valid)
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
-    info = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
-            "flops": nominal_flops(model.predict, params, rgb, sparse, valid, sparse, valid),
-            "xla_memory_bytes": _jax_memory(compiled)}
-    dev = jax.devices()[0]
-    peak = (lambda: dev.memory_stats().get("peak_bytes_in_use")) if dev.platform != "cpu" else None
+    compiled, info = compile_timed(jax.jit(model.predict), model.predict, params, rgb, sparse, valid, sparse, valid)
     return Runner(f"jax {dtype}", lambda: jax.block_until_ready(compiled(params, rgb, sparse, valid, sparse, valid)),
-                  device_peak=peak), info
+                  device_peak=jax_device_peak()), info
 
 
 def torch_forward(ref, dtype: str, b: int, h: int, w: int, layout: str) -> Runner:
@@ -270,7 +275,6 @@ def train_batch(b: int, h: int, w: int, seed: int = 0) -> dict:
 
 
 def jax_train(params, config, dtype: str, remat: bool, batch: dict) -> tuple[Runner, dict]:
-    import jax
     import jax.numpy as jnp
 
     from ssd_jax.optim import make_optimizer
@@ -283,23 +287,15 @@ def jax_train(params, config, dtype: str, remat: bool, batch: dict) -> tuple[Run
     trainable = jax.tree_util.tree_map(jnp.copy, trainable)  # donated below: keep the forward's params intact
     state = {"trainable": trainable, "opt": tx.init(trainable)}
     jb = {k: jnp.asarray(v) for k, v in batch.items()}
-    fn = jax.jit(make_train_step(model, tx), donate_argnums=(0, 1))
-    t0 = time.perf_counter()
-    lowered = fn.lower(state["trainable"], state["opt"], frozen, jb)
-    t1 = time.perf_counter()
-    compiled = lowered.compile()
-    t2 = time.perf_counter()
+    step = make_train_step(model, tx)
+    compiled, info = compile_timed(jax.jit(step, donate_argnums=(0, 1)), step, state["trainable"], state["opt"],
+                                   frozen, jb)
 
     def call():
         state["trainable"], state["opt"], m = compiled(state["trainable"], state["opt"], frozen, jb)
         jax.block_until_ready(m)
 
-    info = {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
-            "flops": nominal_flops(make_train_step(model, tx), state["trainable"], state["opt"], frozen, jb),
-            "xla_memory_bytes": _jax_memory(compiled)}
-    dev = jax.devices()[0]
-    peak = (lambda: dev.memory_stats().get("peak_bytes_in_use")) if dev.platform != "cpu" else None
-    return Runner(f"jax train {dtype}{' remat' if remat else ''}", call, device_peak=peak), info
+    return Runner(f"jax train {dtype}{' remat' if remat else ''}", call, device_peak=jax_device_peak()), info
 
 
 def torch_train(ref, dtype: str, remat: bool, batch: dict, layout: str) -> Runner:
@@ -333,7 +329,6 @@ def torch_train(ref, dtype: str, remat: bool, batch: dict, layout: str) -> Runne
 
 def compile_probe(h: int, w: int, unet: str) -> dict:
     """Trace + compile the full forward from abstract params (no weights): a child process's figures."""
-    import jax
     import jax.numpy as jnp
 
     from convert.pipeline_folder import conditional_decoder_shapes
@@ -457,7 +452,6 @@ def main(argv=None) -> int:
         print(json.dumps(compile_probe(h, w, args.unet)))
         return 0
 
-    import jax
     import torch
 
     from ssd_jax import compile_cache
