@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import winograd
 from .configs import VAEConfig
 from .layers import Downsample2D, Dtype, conv
 from .vae import Decoder, DownEncoderBlock2D, VAEMidBlock
@@ -93,7 +94,7 @@ class ConditionalDecoder(nn.Module):
         for level, feat in enumerate(features):
             fusion = nn.Conv(feat.shape[-1], (1, 1), dtype=self.dtype, param_dtype=jnp.float32,
                              kernel_init=nn.initializers.zeros, bias_init=nn.initializers.zeros,
-                             name=f"fusion.{level}")
+                             conv_general_dilated=winograd.conv_general_dilated, name=f"fusion.{level}")
             fusers.append(_Fuser(fusion, feat))
         if cfg.use_post_quant_conv:
             z = conv(cfg.latent_channels, 1, dtype=self.dtype, name="post_quant_conv")(z.astype(self.dtype))

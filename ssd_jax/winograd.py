@@ -7,9 +7,10 @@ convolution. The transforms are unrolled sums (zero coefficients skipped) that X
 fp32 error against the direct convolution: ~2e-6 (F2) and ~2e-5 (F4) relative to max |y|.
 
 :func:`conv_general_dilated` has the signature of ``jax.lax.conv_general_dilated`` and is what
-``ssd_jax.layers.conv`` hands to Flax: it takes the Winograd path for the 3x3 stride-1 float32
-convolutions that :func:`use_winograd` selects, and the direct convolution for everything else,
-so params and results keep their shapes and names.
+``ssd_jax.layers.conv`` hands to Flax: under ``auto`` on CPU it takes the Winograd path for the
+large 3x3 stride-1 float32 convolutions, a plain matmul for 1x1 convolutions (XLA:CPU's 1x1
+conv kernel-gradient runs ~25x slower than its forward; the matmul's is as fast), and the direct
+convolution for everything else, so params and results keep their shapes and names.
 """
 
 from __future__ import annotations
@@ -40,8 +41,9 @@ _algorithm = os.environ.get(ENV, "auto")
 
 
 def set_conv_algorithm(name: str) -> None:
-    """``auto`` (Winograd for large fp32 3x3 convs on CPU, direct elsewhere), ``direct``,
-    ``winograd2`` or ``winograd4`` (every eligible conv). Read when a function is traced."""
+    """``auto`` (on CPU: Winograd for large fp32 3x3 convs and a matmul for 1x1 convs; direct
+    elsewhere), ``direct`` (always ``lax.conv``), ``winograd2`` or ``winograd4`` (every eligible
+    3x3 conv, 1x1 as matmuls). Read when a function is traced."""
     global _algorithm
     if name not in ALGORITHMS:
         raise ValueError(f"conv algorithm must be one of {ALGORITHMS}, got {name!r}")
@@ -74,9 +76,17 @@ def _combine(coefficients, values):
     return out
 
 
+def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
+    """``G k G^T`` per (Cin, Cout): ``[3, 3, Cin, Cout]`` -> ``[(m + 2)^2, Cin, Cout]``, as unrolled
+    sums of the 9 taps (one fused pass; an einsum here costs a transpose of the kernel)."""
+    g, a = _MATRICES[m][1], m + 2
+    rows = [[_combine(g[q], [kernel[i, j] for j in range(3)]) for q in range(a)] for i in range(3)]
+    return jnp.stack([_combine(g[p], [rows[i][q] for i in range(3)]) for p in range(a) for q in range(a)], 0)
+
+
 def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     """``[B, H, W, Cin]`` * ``[3, 3, Cin, Cout]`` (stride 1, zero padding 1) -> ``[B, H, W, Cout]``."""
-    bt, g, at = _MATRICES[m]
+    bt, _, at = _MATRICES[m]
     a = m + 2
     b, h, w, c = x.shape
     nh, nw = -(-h // m), -(-w // m)
@@ -85,8 +95,7 @@ def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     rows = [[_combine(bt[p], [d[i][j] for i in range(a)]) for p in range(a)] for j in range(a)]
     v = [[_combine(bt[q], [rows[j][p] for j in range(a)]) for q in range(a)] for p in range(a)]
     v = jnp.stack([v[p][q] for p in range(a) for q in range(a)], 0).reshape(a * a, b * nh * nw, c)
-    gk = jnp.asarray(g, kernel.dtype)
-    u = jnp.einsum("ai,ijcd,bj->abcd", gk, kernel, gk, precision=lax.Precision.HIGHEST).reshape(a * a, c, -1)
+    u = kernel_transform(kernel, m)
     prod = jnp.einsum("tpc,tcd->tpd", v, u).reshape(a, a, b, nh, nw, -1)
     cols = [[_combine(at[o], [prod[i, j] for i in range(a)]) for o in range(m)] for j in range(a)]
     y = [[_combine(at[p], [cols[j][o] for j in range(a)]) for p in range(m)] for o in range(m)]
@@ -118,6 +127,13 @@ def _f4_bwd(residuals, dy):
 winograd_conv3x3_f4.defvjp(_f4_fwd, _f4_bwd)
 
 
+def _pointwise_as_matmul() -> bool:
+    """1x1 convs as a matmul: on CPU under ``auto`` and under the forced Winograd algorithms."""
+    if _algorithm == "direct":
+        return False
+    return _algorithm != "auto" or jax.default_backend() == "cpu"
+
+
 def _tile(x_shape, kernel_shape) -> int | None:
     """The Winograd tile for this conv under the current algorithm, or None for the direct conv."""
     if _algorithm == "direct":
@@ -133,18 +149,42 @@ def _tile(x_shape, kernel_shape) -> int | None:
     return 4
 
 
+def pointwise_conv(x: jax.Array, kernel: jax.Array, preferred_element_type=None) -> jax.Array:
+    """A 1x1 stride-1 convolution as a matmul: ``[B, H, W, Cin]`` * ``[1, 1, Cin, Cout]`` ->
+    ``[B, H, W, Cout]``."""
+    return lax.dot_general(x, kernel[0, 0], (((x.ndim - 1,), (0,)), ((), ())),
+                           preferred_element_type=preferred_element_type)
+
+
+def _plain_nhwc(lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
+                feature_group_count, batch_group_count) -> bool:
+    """Stride 1, no dilation, no groups, NHWC / HWIO layout."""
+    if rhs.ndim != 4 or tuple(window_strides) != (1, 1) or feature_group_count != 1 or batch_group_count != 1:
+        return False
+    if not all(d in (None, 1, (1, 1)) for d in (lhs_dilation, rhs_dilation)):
+        return False
+    nhwc = lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
+    return lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers) == nhwc
+
+
+def _pads(padding) -> list[tuple[int, int]] | None:
+    """Explicit padding pairs, or None for a string padding."""
+    return None if isinstance(padding, str) else [tuple(p) for p in padding]
+
+
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
                          preferred_element_type=None):
-    """``jax.lax.conv_general_dilated``, with the Winograd path for eligible 3x3 convs."""
-    eligible = (not isinstance(padding, str) and [tuple(p) for p in padding] == [(1, 1), (1, 1)]
-                and rhs.ndim == 4 and tuple(rhs.shape[:2]) == (3, 3) and tuple(window_strides) == (1, 1))
-    eligible = eligible and feature_group_count == 1 and batch_group_count == 1
-    eligible = eligible and all(d in (None, 1, (1, 1)) for d in (lhs_dilation, rhs_dilation))
-    eligible = eligible and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32
-    if eligible:
-        nhwc = lax.conv_dimension_numbers(lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
-        eligible = lax.conv_dimension_numbers(lhs.shape, rhs.shape, dimension_numbers) == nhwc
+    """``jax.lax.conv_general_dilated``, with the Winograd path for eligible 3x3 convs and a
+    matmul for 1x1 convs (``auto`` on CPU, or any ``winograd*`` algorithm)."""
+    plain = _plain_nhwc(lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
+                        feature_group_count, batch_group_count)
+    pads = _pads(padding)
+    unpadded = isinstance(padding, str) or pads == [(0, 0), (0, 0)]
+    if plain and tuple(rhs.shape[:2]) == (1, 1) and unpadded and _pointwise_as_matmul():
+        return pointwise_conv(lhs, rhs, preferred_element_type)
+    eligible = (plain and pads == [(1, 1), (1, 1)] and tuple(rhs.shape[:2]) == (3, 3)
+                and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32)
     tile = _tile(lhs.shape, rhs.shape) if eligible else None
     if tile == 4:
         return winograd_conv3x3_f4(lhs, rhs)

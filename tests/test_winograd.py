@@ -1,5 +1,6 @@
 """Winograd 3x3 convolutions equal the direct convolution (values and gradients); dispatch rules."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -55,14 +56,14 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
         with winograd.conv_algorithm_scope(alg):
             y = layer.apply(params, x)
         assert 0 < rel(y, ref) < 5e-5, alg
-    # Not eligible -> exactly the direct conv: bf16, stride 2, 1x1, and small convs under auto.
+    # Not eligible -> exactly the direct conv: bf16, stride 2, and small convs under auto.
     with winograd.conv_algorithm_scope("winograd4"):
         xb = x.astype(jnp.bfloat16)
         lb = conv(64, 3, dtype=jnp.bfloat16, name="c")
         with winograd.conv_algorithm_scope("direct"):
             want = lb.apply(params, xb)
         np.testing.assert_array_equal(lb.apply(params, xb), want)
-        for layer2, inp in ((conv(8, 3, stride=2), x), (conv(8, 1), x)):
+        for layer2, inp in ((conv(8, 3, stride=2), x),):
             p2 = layer2.init(jax.random.PRNGKey(1), inp)
             out = layer2.apply(p2, inp)
             with winograd.conv_algorithm_scope("direct"):
@@ -86,3 +87,31 @@ def test_f4_forward_with_f2_gradient():
     got = jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3_f4(a, b) * w), (0, 1))(x, k)
     want = jax.grad(lambda a, b: jnp.sum(direct(a, b) * w), (0, 1))(x, k)
     assert all(rel(g, r) < 5e-6 for g, r in zip(got, want))
+
+
+def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():
+    """1x1 convs (shortcuts, fusion convs) take the matmul path on CPU: same values and gradients
+    as ``lax.conv``; ``direct`` keeps ``lax.conv`` itself."""
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.standard_normal((2, 12, 10, 48)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((2, 12, 10, 24)), jnp.float32)
+    layer = conv(24, 1)
+    params = layer.init(jax.random.PRNGKey(3), x)
+    kernel, bias = params["params"]["kernel"], params["params"]["bias"]
+    ref = lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
+    for alg in ("auto", "winograd4"):
+        with winograd.conv_algorithm_scope(alg):
+            jaxpr = str(jax.make_jaxpr(lambda p: layer.apply(p, x))(params))
+            assert "dot_general" in jaxpr and "conv_general_dilated" not in jaxpr, alg
+            assert rel(layer.apply(params, x), ref) < 1e-6, alg
+            got = jax.grad(lambda p: jnp.sum(layer.apply(p, x) * w))(params)["params"]["kernel"]
+        want = jax.grad(lambda k: jnp.sum(lax.conv_general_dilated(
+            x, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) * w))(kernel)
+        assert got.shape == kernel.shape and rel(got, want) < 1e-5, alg
+    with winograd.conv_algorithm_scope("direct"):
+        assert "conv_general_dilated" in str(jax.make_jaxpr(lambda p: layer.apply(p, x))(params))
+        np.testing.assert_array_equal(layer.apply(params, x), ref)
+    # a Flax 1x1 conv with its default "SAME" padding (D_C's fusion convs) goes the same way
+    fusion = nn.Conv(8, (1, 1), conv_general_dilated=winograd.conv_general_dilated)
+    pf = fusion.init(jax.random.PRNGKey(4), x)
+    assert "dot_general" in str(jax.make_jaxpr(lambda p: fusion.apply(p, x))(pf))
