@@ -117,7 +117,7 @@ class Runner:
         t = self.times
         mem = [m for m in self.memory if m is not None]
         return {"median_s": statistics.median(t), "min_s": min(t), "max_s": max(t), "n": len(t),
-                "peak_memory_bytes": max(mem) if mem else None}
+                "times_s": list(t), "peak_memory_bytes": max(mem) if mem else None}
 
 
 def interleave(runners: list[Runner], warmup: int, repeats: int, cpu: bool) -> None:
@@ -424,7 +424,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", help="W x H list (default: 256x256,640x480 on CPU; 640x480,1216x352,768x480,256x256 on GPU)")
     ap.add_argument("--dtypes", help="float32,bfloat16 (default: float32 on CPU, both on GPU)")
     ap.add_argument("--batch-sizes", default="1", help="e.g. 1,2,4: images/s at each batch size")
-    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--warmup", type=int, default=2,
+                    help="untimed calls per runner before the timed ones (default 2: on CPU, JAX's second "
+                         "forward call still ran ~45%% slower than the later ones)")
     ap.add_argument("--repeats", type=int, help="timed calls per runner (default 3 on CPU, 20 on GPU)")
     ap.add_argument("--unet", choices=["full", "half", "tiny"], default="full",
                     help="forward: the UNet (half = half width; tiny = the test configs, a smoke run)")
