@@ -149,10 +149,10 @@ def _tile(x_shape, kernel_shape) -> int | None:
     return 4
 
 
-def pointwise_conv(x: jax.Array, kernel: jax.Array, preferred_element_type=None) -> jax.Array:
+def pointwise_conv(x: jax.Array, kernel: jax.Array, precision=None, preferred_element_type=None) -> jax.Array:
     """A 1x1 stride-1 convolution as a matmul: ``[B, H, W, Cin]`` * ``[1, 1, Cin, Cout]`` ->
     ``[B, H, W, Cout]``."""
-    return lax.dot_general(x, kernel[0, 0], (((x.ndim - 1,), (0,)), ((), ())),
+    return lax.dot_general(x, kernel[0, 0], (((x.ndim - 1,), (0,)), ((), ())), precision=precision,
                            preferred_element_type=preferred_element_type)
 
 
@@ -182,7 +182,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     pads = _pads(padding)
     unpadded = isinstance(padding, str) or pads == [(0, 0), (0, 0)]
     if plain and tuple(rhs.shape[:2]) == (1, 1) and unpadded and _pointwise_as_matmul():
-        return pointwise_conv(lhs, rhs, preferred_element_type)
+        return pointwise_conv(lhs, rhs, precision, preferred_element_type)
     eligible = (plain and pads == [(1, 1), (1, 1)] and tuple(rhs.shape[:2]) == (3, 3)
                 and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32)
     tile = _tile(lhs.shape, rhs.shape) if eligible else None
