@@ -127,8 +127,10 @@ def _f4_bwd(residuals, dy):
 winograd_conv3x3_f4.defvjp(_f4_fwd, _f4_bwd)
 
 
-def _pointwise_as_matmul() -> bool:
-    """1x1 convs as a matmul: on CPU under ``auto`` and under the forced Winograd algorithms."""
+def _rewrites_enabled() -> bool:
+    """Whether convs may leave ``lax.conv`` (Winograd, 1x1 as matmul): never under ``direct``;
+    under ``auto`` only on CPU, where XLA's convolutions are the bottleneck; always under the
+    forced Winograd algorithms."""
     if _algorithm == "direct":
         return False
     return _algorithm != "auto" or jax.default_backend() == "cpu"
@@ -136,13 +138,11 @@ def _pointwise_as_matmul() -> bool:
 
 def _tile(x_shape, kernel_shape) -> int | None:
     """The Winograd tile for this conv under the current algorithm, or None for the direct conv."""
-    if _algorithm == "direct":
+    if not _rewrites_enabled():
         return None
     if _algorithm in ("winograd2", "winograd4"):
         return int(_algorithm[-1])
-    # auto: on CPU, where XLA's direct conv is the bottleneck, for convs big enough to gain
-    if jax.default_backend() != "cpu":
-        return None
+    # auto on CPU: for convs big enough to gain
     _, h, w, c = x_shape
     if c < 64 or h * w < 32 * 32:
         return None
@@ -181,7 +181,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
                         feature_group_count, batch_group_count)
     pads = _pads(padding)
     unpadded = isinstance(padding, str) or pads == [(0, 0), (0, 0)]
-    if plain and tuple(rhs.shape[:2]) == (1, 1) and unpadded and _pointwise_as_matmul():
+    if plain and tuple(rhs.shape[:2]) == (1, 1) and unpadded and _rewrites_enabled():
         return pointwise_conv(lhs, rhs, precision, preferred_element_type)
     eligible = (plain and pads == [(1, 1), (1, 1)] and tuple(rhs.shape[:2]) == (3, 3)
                 and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32)

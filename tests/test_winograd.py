@@ -63,11 +63,11 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
         with winograd.conv_algorithm_scope("direct"):
             want = lb.apply(params, xb)
         np.testing.assert_array_equal(lb.apply(params, xb), want)
-        for layer2, inp in ((conv(8, 3, stride=2), x),):
-            p2 = layer2.init(jax.random.PRNGKey(1), inp)
-            out = layer2.apply(p2, inp)
-            with winograd.conv_algorithm_scope("direct"):
-                np.testing.assert_array_equal(out, layer2.apply(p2, inp))
+        strided = conv(8, 3, stride=2)
+        p2 = strided.init(jax.random.PRNGKey(1), x)
+        out = strided.apply(p2, x)
+        with winograd.conv_algorithm_scope("direct"):
+            np.testing.assert_array_equal(out, strided.apply(p2, x))
     small = x[:, :8, :8, :16]
     l3 = conv(16, 3)
     p3 = l3.init(jax.random.PRNGKey(2), small)
