@@ -67,3 +67,11 @@ TINY_UNET = {
     "flip_sin_to_cos": True,
     "freq_shift": 0,
 }
+
+
+def half_width_unet(unet_config: dict) -> dict:
+    """The UNet's layout at half the channels (head dim 32): a quarter of the params, for
+    comparisons where two full optimizer states do not fit in memory."""
+    cfg = dict(unet_config)
+    cfg["block_out_channels"] = [c // 2 for c in unet_config["block_out_channels"]]
+    return cfg

@@ -22,14 +22,6 @@ from .torch_pipeline import TorchSSD
 from .weights import torch_to_flax
 
 
-def half_width_unet(unet_config: Mapping) -> dict:
-    """The UNet's layout at half the channels (head dim 32): a quarter of the params, for
-    comparisons where two full optimizer states do not fit in memory."""
-    cfg = dict(unet_config)
-    cfg["block_out_channels"] = [c // 2 for c in unet_config["block_out_channels"]]
-    return cfg
-
-
 def reference_pair(vae_config: Mapping, unet_config: Mapping, seed: int = 0) -> tuple[TorchSSD, dict, SSDConfig]:
     """``(torch model in eval mode, Flax params (numpy), SSDConfig)`` holding the same weights; D_C has
     random (non-zero) fusion weights so the condition path does real work."""

@@ -98,7 +98,9 @@ def test_pipeline_api_equals_model_at_native_resolution(tiny):
 def test_full_pipeline_matches_torch(tmp_path):
     make_random_pipeline(tmp_path / "src", tiny=False, text_encoder=False, conditional_decoder=True)
     import_pipeline(tmp_path / "src", tmp_path / "ckpt", text_embedding=tmp_path / "src" / "text_embedding.npy")
-    errs = check(tmp_path / "src", tmp_path / "ckpt", [(64, 64), (64, 96)], "full", bf16=True)
+    # One non-square size (each size and dtype is a separate full-model compile, ~1 min on CI's CPU);
+    # the tiny test above covers a second size.
+    errs = check(tmp_path / "src", tmp_path / "ckpt", [(64, 96)], "full", bf16=True)
     assert max(e for d, e in errs if d == "float32") <= 1e-4
     assert max(e for d, e in errs if d == "bfloat16") <= 5e-2
 

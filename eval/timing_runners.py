@@ -1,0 +1,278 @@
+"""What ``eval.timing`` times: one runner per framework and setting, built inside the process that
+runs it (see ``eval.timing_workers``).
+
+A runner's ``once()`` runs one call to completion and records its wall time and memory: the device
+allocator's peak on GPU, the resident-set growth during the call on CPU. Torch is imported inside
+the torch runners only, so that the JAX worker process never loads it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import statistics
+import threading
+import time
+from types import SimpleNamespace
+
+import jax
+import numpy as np
+
+# ------------------------------------------------------------------------------------------ measuring
+
+
+class PeakRSS:
+    """Samples the resident set size in a thread: peak growth over the value at start (bytes)."""
+
+    def __init__(self, interval: float = 0.005):
+        self.interval, self.peak, self._stop = interval, 0, threading.Event()
+
+    @staticmethod
+    def rss() -> int:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+    def __enter__(self):
+        self.base = self.rss()
+        self.peak = self.base
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(self.interval):
+            self.peak = max(self.peak, self.rss())
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, self.rss())
+        self.growth = self.peak - self.base
+
+
+@dataclasses.dataclass
+class Runner:
+    """One thing to time: ``call()`` runs it to completion; ``peak_memory()`` reads device peaks."""
+
+    name: str
+    call: object
+    times: list = dataclasses.field(default_factory=list)
+    memory: list = dataclasses.field(default_factory=list)
+    reset_memory: object = None
+    device_peak: object = None
+    setup: object = None  # run before each call, untimed (e.g. torch's memory-format switch)
+
+    def once(self, cpu: bool, record: bool = True) -> tuple[float, int | None]:
+        """One call: ``(seconds, memory bytes or None)``, also appended to ``times`` / ``memory``
+        when ``record``."""
+        if self.setup:
+            self.setup()
+        if self.reset_memory:
+            self.reset_memory()
+        if cpu:
+            with PeakRSS() as m:
+                t0 = time.perf_counter()
+                self.call()
+                dt = time.perf_counter() - t0
+            mem = m.growth
+        else:
+            t0 = time.perf_counter()
+            self.call()
+            dt = time.perf_counter() - t0
+            mem = self.device_peak() if self.device_peak else None
+        if record:
+            self.times.append(dt)
+            self.memory.append(mem)
+        return dt, mem
+
+    def stats(self) -> dict:
+        t = self.times
+        mem = [m for m in self.memory if m is not None]
+        return {"median_s": statistics.median(t), "min_s": min(t), "max_s": max(t), "n": len(t),
+                "times_s": list(t), "peak_memory_bytes": max(mem) if mem else None}
+
+
+def matmul_peak(dtype: str, n: int = 4096) -> float:
+    """FLOP/s of a large jitted matmul: a practical peak of this device for ``dtype``."""
+    import jax.numpy as jnp
+
+    a = jnp.ones((n, n), dtype)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    t = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        f(a).block_until_ready()
+        t.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / min(t)
+
+
+def _flops(compiled) -> float | None:
+    """FLOPs of a compiled (or lowered) function by XLA's cost analysis."""
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):
+        cost = cost[0] if cost else {}
+    return float(cost["flops"]) if cost and "flops" in cost else None
+
+
+def nominal_flops(fn, *args) -> float | None:
+    """The model's FLOPs with direct convolutions (Winograd executes fewer multiplications; the
+    achieved FLOP/s is quoted against this nominal count, as for torch), from the unoptimised HLO."""
+    from ssd_jax import winograd
+
+    with winograd.conv_algorithm_scope("direct"):
+        return _flops(jax.jit(fn).lower(*args))
+
+
+def _jax_memory(compiled) -> int | None:
+    try:
+        m = compiled.memory_analysis()
+        return int(m.temp_size_in_bytes + m.output_size_in_bytes + m.argument_size_in_bytes)
+    except (AttributeError, NotImplementedError, TypeError):
+        return None
+
+
+# ------------------------------------------------------------------------------------------ models
+
+
+def model_configs(unet: str) -> tuple[dict, dict]:
+    """diffusers configs (VAE, UNet): ``full`` SD2 VAE + Marigold UNet, ``half`` with the UNet at
+    half width, ``tiny`` the test configs (a smoke run of the harness, not a benchmark)."""
+    from convert import reference_configs as rc
+
+    if unet == "tiny":
+        return rc.TINY_VAE, rc.TINY_UNET
+    return rc.SD2_VAE, (rc.MARIGOLD_UNET if unet == "full" else rc.half_width_unet(rc.MARIGOLD_UNET))
+
+
+def forward_inputs(b: int, h: int, w: int, seed: int = 0, density: float = 0.01):
+    rng = np.random.default_rng(seed)
+    rgb = rng.uniform(-1, 1, (b, h, w, 3)).astype(np.float32)
+    valid = rng.uniform(size=(b, h, w)) < density
+    sparse = np.where(valid, rng.uniform(0.5, 20, (b, h, w)), 0).astype(np.float32)
+    return rgb, sparse, valid
+
+
+def compile_timed(jitted, fn, *args) -> tuple[object, dict]:
+    """Lower and compile ``jitted(*args)``, timing each phase apart, with XLA's FLOPs and memory
+    (``fn`` is the un-jitted function, for the nominal FLOP count)."""
+    t0 = time.perf_counter()
+    lowered = jitted.lower(*args)
+    t1 = time.perf_counter()
+    compiled = lowered.compile()
+    t2 = time.perf_counter()
+    return compiled, {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
+                      "flops": nominal_flops(fn, *args), "xla_memory_bytes": _jax_memory(compiled)}
+
+
+def jax_device_peak():
+    """A reader of the device allocator's peak (None on CPU, where the resident set is sampled)."""
+    dev = jax.devices()[0]
+    return (lambda: dev.memory_stats().get("peak_bytes_in_use")) if dev.platform != "cpu" else None
+
+
+def jax_forward(params, config, dtype: str, b: int, h: int, w: int) -> tuple[Runner, dict]:
+    import jax.numpy as jnp
+
+    from ssd_jax.pipeline import SSDModel
+
+    model = SSDModel(config, dtype)
+    rgb, sparse, valid = (jnp.asarray(x) for x in forward_inputs(b, h, w))
+    compiled, info = compile_timed(jax.jit(model.predict), model.predict, params, rgb, sparse, valid, sparse, valid)
+    return Runner(f"jax {dtype}", lambda: jax.block_until_ready(compiled(params, rgb, sparse, valid, sparse, valid)),
+                  device_peak=jax_device_peak()), info
+
+
+def torch_forward(ref, dtype: str, b: int, h: int, w: int, layout: str) -> Runner:
+    import torch
+
+    device = next(ref.parameters()).device
+    rgb, sparse, _ = forward_inputs(b, h, w)
+    rgb_t = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))).to(device)
+    if layout == "channels_last":
+        rgb_t = rgb_t.contiguous(memory_format=torch.channels_last)
+    sparse_t = torch.from_numpy(sparse).to(device)
+    cuda = device.type == "cuda"
+
+    def setup():
+        ref.to(memory_format=torch.channels_last if layout == "channels_last" else torch.contiguous_format)
+
+    def call():
+        with torch.inference_mode(), torch.autocast(device.type, torch.bfloat16, enabled=dtype == "bfloat16"):
+            out = ref(rgb_t, sparse_t)
+        if cuda:
+            torch.cuda.synchronize()
+        return out
+
+    def reset():
+        if cuda:
+            torch.cuda.reset_peak_memory_stats()
+
+    return Runner(f"torch {dtype} {layout}", call, reset_memory=reset,
+                  device_peak=(torch.cuda.max_memory_allocated if cuda else None), setup=setup)
+
+
+# ------------------------------------------------------------------------------------------ training
+
+
+PAPER_OPTIM = SimpleNamespace(steps=20000, warmup_steps=100, final_lr_ratio=0.01, lr_decoder=3e-5, lr_unet=3e-6,
+                              adam_b1=0.9, adam_b2=0.999, adam_eps=1e-8, weight_decay=1e-2, grad_clip=1.0,
+                              accumulation=1)
+
+
+def train_batch(b: int, h: int, w: int, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    valid = rng.uniform(size=(b, h, w)) < 0.95
+    return {"rgb": rng.uniform(-1, 1, (b, h, w, 3)).astype(np.float32),
+            "depth": np.where(valid, rng.uniform(0.5, 10, (b, h, w)), 0).astype(np.float32),
+            "valid": valid, "sparse": valid & (rng.uniform(size=(b, h, w)) < 0.02)}
+
+
+def jax_train(params, config, dtype: str, remat: bool, batch: dict) -> tuple[Runner, dict]:
+    import jax.numpy as jnp
+
+    from ssd_jax.optim import make_optimizer
+    from ssd_jax.pipeline import SSDModel
+    from ssd_jax.training import make_train_step, split_params
+
+    model = SSDModel(config, dtype, remat)
+    tx = make_optimizer(PAPER_OPTIM)
+    trainable, frozen = split_params(params)
+    trainable = jax.tree_util.tree_map(jnp.copy, trainable)  # donated below: keep the forward's params intact
+    state = {"trainable": trainable, "opt": tx.init(trainable)}
+    jb = {k: jnp.asarray(v) for k, v in batch.items()}
+    step = make_train_step(model, tx)
+    compiled, info = compile_timed(jax.jit(step, donate_argnums=(0, 1)), step, state["trainable"], state["opt"],
+                                   frozen, jb)
+
+    def call():
+        state["trainable"], state["opt"], m = compiled(state["trainable"], state["opt"], frozen, jb)
+        jax.block_until_ready(m)
+
+    return Runner(f"jax train {dtype}{' remat' if remat else ''}", call, device_peak=jax_device_peak()), info
+
+
+def torch_train(ref, dtype: str, remat: bool, batch: dict, layout: str) -> Runner:
+    import torch
+
+    from convert.torch_training import torch_optimizer, torch_train_step
+
+    device = next(ref.parameters()).device
+    ref.train()
+    if remat:
+        ref.unet.enable_gradient_checkpointing()
+    opt = torch_optimizer(ref)
+    cuda = device.type == "cuda"
+
+    def setup():
+        ref.to(memory_format=torch.channels_last if layout == "channels_last" else torch.contiguous_format)
+
+    def call():
+        with torch.autocast(device.type, torch.bfloat16, enabled=dtype == "bfloat16"):
+            torch_train_step(ref, opt, batch)
+        if cuda:
+            torch.cuda.synchronize()
+
+    return Runner(f"torch train {dtype} {layout}", call,
+                  reset_memory=(torch.cuda.reset_peak_memory_stats if cuda else None),
+                  device_peak=(torch.cuda.max_memory_allocated if cuda else None), setup=setup)

@@ -1,0 +1,226 @@
+"""The frameworks of ``eval.timing``, each in its own spawned worker process.
+
+The benchmark interleaves calls (JAX, torch, torch channels_last, JAX, ...) one at a time, so the
+worker that is not called sits idle in a pipe read. Two processes keep torch's thread pool,
+allocator and page state out of JAX's process and the other way round: in one process, a JAX train
+step on the 2-core CPU ran 15-30% slower right after torch's work than alone. ``LocalWorker`` hosts
+both in the calling process instead (``--one-process``, to compare).
+
+Weights: the torch worker builds the random-weight reference pair and writes the Flax params, one
+``.npy`` per leaf, to a folder that the JAX worker then loads (never torch in the JAX process).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import multiprocessing
+import os
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from . import timing_runners as tr
+
+
+class WorkerError(RuntimeError):
+    """A worker's command raised, or the worker died (e.g. killed for memory)."""
+
+
+# ------------------------------------------------------------------------------------------ commands
+# Each runs inside a worker: ``state`` is that worker's dict (models, params, runners).
+
+
+def configure_jax(state: dict, conv: str) -> dict:
+    import jax
+
+    from ssd_jax import compile_cache, winograd
+
+    winograd.set_conv_algorithm(conv)
+    compile_cache.enable()
+    return {"jax_backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
+            "jax": jax.__version__, "jax_conv_algorithm": conv}
+
+
+def configure_torch(state: dict, threads: int | None) -> dict:
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+
+
+def matmul_peak(state: dict, dtype: str) -> float:
+    return tr.matmul_peak(dtype)
+
+
+def _save_leaves(tree: dict, folder: Path, prefix: str = "") -> None:
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            _save_leaves(value, folder, f"{prefix}{key}/")
+        else:
+            path = folder / f"{prefix}{key}.npy"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(path, np.asarray(value, np.float32))
+
+
+def _load_leaves(folder: Path) -> dict:
+    tree: dict = {}
+    for path in sorted(folder.rglob("*.npy")):
+        *groups, leaf = path.relative_to(folder).with_suffix("").parts
+        node = tree
+        for g in groups:
+            node = node.setdefault(g, {})
+        node[leaf] = np.load(path)
+    return tree
+
+
+def build_torch(state: dict, unet: str, seed: int, folder: str | None, cuda: bool):
+    """The torch reference (kept here) and its SSDConfig; its Flax params go to ``folder``
+    (``None``: kept in ``state`` for a JAX runner in this same process)."""
+    from convert.reference_pair import reference_pair
+
+    ref, params, config = reference_pair(*tr.model_configs(unet), seed)
+    state["ref"] = ref.cuda() if cuda else ref
+    if folder is None:
+        state["flax_params"] = params
+    else:
+        _save_leaves(params, Path(folder))
+    del params
+    gc.collect()
+    return config
+
+
+def load_jax(state: dict, folder: str | None, config) -> None:
+    import jax
+
+    params = state.pop("flax_params") if folder is None else _load_leaves(Path(folder))
+    state["params"] = jax.block_until_ready(jax.device_put(params))
+    state["config"] = config
+    del params
+    gc.collect()
+
+
+def drop_models(state: dict) -> None:
+    for key in ("ref", "params", "flax_params", "runners"):
+        state.pop(key, None)
+    gc.collect()
+
+
+def _add(state: dict, runner: tr.Runner) -> str:
+    state.setdefault("runners", {})[runner.name] = runner
+    return runner.name
+
+
+def jax_forward(state: dict, dtype: str, b: int, h: int, w: int) -> tuple[str, dict]:
+    runner, info = tr.jax_forward(state["params"], state["config"], dtype, b, h, w)
+    return _add(state, runner), info
+
+
+def torch_forward(state: dict, dtype: str, b: int, h: int, w: int, layout: str) -> tuple[str, None]:
+    return _add(state, tr.torch_forward(state["ref"], dtype, b, h, w, layout)), None
+
+
+def jax_train(state: dict, dtype: str, remat: bool, b: int, h: int, w: int) -> tuple[str, dict]:
+    runner, info = tr.jax_train(state["params"], state["config"], dtype, remat, tr.train_batch(b, h, w))
+    return _add(state, runner), info
+
+
+def torch_train(state: dict, dtype: str, remat: bool, b: int, h: int, w: int, layout: str) -> tuple[str, None]:
+    return _add(state, tr.torch_train(state["ref"], dtype, remat, tr.train_batch(b, h, w), layout)), None
+
+
+def once(state: dict, name: str, cpu: bool) -> tuple[float, int | None]:
+    return state["runners"][name].once(cpu, record=False)
+
+
+def drop_runners(state: dict) -> None:
+    state.pop("runners", None)
+    gc.collect()
+
+
+COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak, build_torch, load_jax, drop_models,
+                                    jax_forward, torch_forward, jax_train, torch_train, once, drop_runners)}
+
+
+# ------------------------------------------------------------------------------------------ hosts
+
+
+def serve(conn, env: dict) -> None:
+    """A worker's loop: ``(command, args)`` in, ``("ok", value)`` or ``("error", traceback)`` out,
+    until ``None``."""
+    os.environ.update(env)
+    state: dict = {}
+    while (msg := conn.recv()) is not None:
+        command, args = msg
+        try:
+            conn.send(("ok", COMMANDS[command](state, *args)))
+        except Exception:  # noqa: BLE001 - reported to the orchestrator, which raises it
+            conn.send(("error", traceback.format_exc()))
+    conn.close()
+
+
+class Worker:
+    """A spawned process (no state shared with this one) that runs ``COMMANDS`` on request."""
+
+    def __init__(self, name: str, env: dict | None = None):
+        ctx = multiprocessing.get_context("spawn")
+        self.name = name
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=serve, args=(child, env or {}), name=f"eval.timing {name}", daemon=True)
+        self._proc.start()
+        child.close()
+
+    def request(self, command: str, *args):
+        try:
+            self._conn.send((command, args))
+            status, value = self._conn.recv()
+        except (EOFError, BrokenPipeError, ConnectionResetError):
+            self._proc.join(5)
+            raise WorkerError(f"the {self.name} worker died during {command!r} (exit code {self._proc.exitcode}; "
+                              "-9 is usually the kernel's out-of-memory kill)") from None
+        if status == "error":
+            raise WorkerError(f"the {self.name} worker's {command!r} failed:\n{value}")
+        return value
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            try:
+                self._conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            self._proc.join(30)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join()
+        self._conn.close()
+
+
+class LocalWorker:
+    """The same commands run in this process (both frameworks share it: ``--one-process``)."""
+
+    name = "local"
+
+    def __init__(self):
+        self.state: dict = {}
+
+    def request(self, command: str, *args):
+        return COMMANDS[command](self.state, *args)
+
+    def close(self) -> None:
+        drop_models(self.state)
+
+
+@dataclasses.dataclass
+class RemoteRunner(tr.Runner):
+    """The orchestrator's handle on a runner that lives in ``worker``: keeps its times."""
+
+    worker: object = None
+
+    def once(self, cpu: bool, record: bool = True) -> tuple[float, int | None]:
+        dt, mem = self.worker.request("once", self.name, cpu)
+        if record:
+            self.times.append(dt)
+            self.memory.append(mem)
+        return dt, mem
