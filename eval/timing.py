@@ -147,15 +147,26 @@ def _collect(setting: str, batch: int, runners: list, info: dict | None) -> list
     return rows
 
 
-def open_workers(one_process: bool):
-    """(JAX worker, torch worker): two spawned processes, or one ``LocalWorker`` for both."""
+def open_workers(one_process: bool, env: dict):
+    """(JAX worker, torch worker): two spawned processes with ``env`` added to both environments,
+    or one ``LocalWorker`` for both."""
     if one_process:
         local = timing_workers.LocalWorker()
         return local, local
     # Two processes on one GPU: JAX must not take 75% of its memory up front. The torch worker uses
     # JAX only for parameter shapes, on the CPU.
-    jax_env = {"XLA_PYTHON_CLIENT_PREALLOCATE": os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "false")}
-    return timing_workers.Worker("jax", jax_env), timing_workers.Worker("torch", {"JAX_PLATFORMS": "cpu"})
+    jax_env = {"XLA_PYTHON_CLIENT_PREALLOCATE": os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "false"), **env}
+    return timing_workers.Worker("jax", jax_env), timing_workers.Worker("torch", {"JAX_PLATFORMS": "cpu", **env})
+
+
+def _env_pairs(items: list[str]) -> dict:
+    env = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"error: --worker-env {item!r} is not KEY=VALUE")
+        env[key] = value
+    return env
 
 
 def load_models(jax_worker, torch_worker, unet: str, cuda: bool) -> None:
@@ -186,6 +197,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-torch", action="store_true", help="JAX only")
     ap.add_argument("--one-process", action="store_true",
                     help="run JAX and torch in this one process instead of a worker process each")
+    ap.add_argument("--worker-env", action="append", default=[], metavar="KEY=VALUE",
+                    help="an environment variable for both worker processes from their start (repeatable), "
+                         "e.g. the README's GLIBC_TUNABLES=... that keeps XLA's freed memory in the process")
     ap.add_argument("--no-forward", action="store_true", help="skip the forward benchmark")
     ap.add_argument("--train", action="store_true", help="also time one optimizer step")
     ap.add_argument("--train-size", default="256x256")
@@ -208,9 +222,13 @@ def main(argv=None) -> int:
         print(json.dumps(compile_probe(h, w, args.unet)))
         return 0
 
-    jax_worker, torch_worker = open_workers(args.one_process)
+    env = _env_pairs(args.worker_env)
+    if env and args.one_process:
+        raise SystemExit("error: --worker-env needs the worker processes (drop --one-process; set the "
+                         "variables before starting Python instead)")
+    jax_worker, torch_worker = open_workers(args.one_process, env)
     try:
-        benchmark(args, jax_worker, torch_worker)
+        benchmark(args, jax_worker, torch_worker, env)
     finally:
         jax_worker.close()
         if torch_worker is not jax_worker:
@@ -219,13 +237,15 @@ def main(argv=None) -> int:
     return 0
 
 
-def benchmark(args, jax_worker, torch_worker) -> None:
+def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-               "cpu_count": os.cpu_count(), "processes": "one" if args.one_process else "a JAX and a torch worker"}
-    machine.update(jax_worker.request("configure_jax", args.conv))
+               "cpu_count": os.cpu_count(), "processes": "one" if args.one_process else "a JAX and a torch worker",
+               "worker_env": env}
+    env_keys = sorted(env)
+    machine.update(jax_worker.request("configure_jax", args.conv, env_keys))
     gpu = machine["jax_backend"] == "gpu"
     cpu_mode = not gpu
-    machine.update(torch_worker.request("configure_torch", None if gpu else os.cpu_count() or 1))
+    machine.update(torch_worker.request("configure_torch", None if gpu else os.cpu_count() or 1, env_keys))
     cuda = gpu and not args.no_torch
     sizes = _sizes(args.sizes or ("640x480,1216x352,768x480,256x256" if gpu else "256x256,640x480"))
     dtypes = (args.dtypes or ("float32,bfloat16" if gpu else "float32")).split(",")

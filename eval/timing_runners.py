@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import resource
 import statistics
 import threading
 import time
@@ -52,44 +53,58 @@ class PeakRSS:
 
 @dataclasses.dataclass
 class Runner:
-    """One thing to time: ``call()`` runs it to completion; ``peak_memory()`` reads device peaks."""
+    """One thing to time: ``call()`` runs it to completion; ``device_peak()`` reads the device
+    allocator's peak (GPU)."""
 
     name: str
     call: object
     times: list = dataclasses.field(default_factory=list)
     memory: list = dataclasses.field(default_factory=list)
+    counters: list = dataclasses.field(default_factory=list)
     reset_memory: object = None
     device_peak: object = None
     setup: object = None  # run before each call, untimed (e.g. torch's memory-format switch)
 
-    def once(self, cpu: bool, record: bool = True) -> tuple[float, int | None]:
-        """One call: ``(seconds, memory bytes or None)``, also appended to ``times`` / ``memory``
-        when ``record``."""
+    def once(self, cpu: bool, record: bool = True) -> tuple[float, int | None, dict]:
+        """One call: ``(seconds, memory bytes or None, process counters)``, the counters being this
+        process's user and system CPU seconds, minor page faults and (CPU) peak resident set during
+        the call; also appended to ``times`` / ``memory`` / ``counters`` when ``record``. ``memory``
+        is the device allocator's peak on GPU, the resident set's growth during the call on CPU
+        (near 0 where freed memory stays in the process, e.g. under glibc malloc tunables)."""
         if self.setup:
             self.setup()
         if self.reset_memory:
             self.reset_memory()
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
         if cpu:
             with PeakRSS() as m:
                 t0 = time.perf_counter()
                 self.call()
                 dt = time.perf_counter() - t0
-            mem = m.growth
+            mem, peak_rss = m.growth, m.peak
         else:
             t0 = time.perf_counter()
             self.call()
             dt = time.perf_counter() - t0
-            mem = self.device_peak() if self.device_peak else None
+            mem, peak_rss = self.device_peak() if self.device_peak else None, None
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        counters = {"user_s": r1.ru_utime - r0.ru_utime, "system_s": r1.ru_stime - r0.ru_stime,
+                    "minor_faults": r1.ru_minflt - r0.ru_minflt, "peak_rss_bytes": peak_rss}
         if record:
-            self.times.append(dt)
-            self.memory.append(mem)
-        return dt, mem
+            self.record(dt, mem, counters)
+        return dt, mem, counters
+
+    def record(self, seconds: float, memory: int | None, counters: dict) -> None:
+        self.times.append(seconds)
+        self.memory.append(memory)
+        self.counters.append(counters)
 
     def stats(self) -> dict:
         t = self.times
         mem = [m for m in self.memory if m is not None]
         return {"median_s": statistics.median(t), "min_s": min(t), "max_s": max(t), "n": len(t),
-                "times_s": list(t), "peak_memory_bytes": max(mem) if mem else None}
+                "times_s": list(t), **{k: [c[k] for c in self.counters] for k in ("user_s", "system_s", "minor_faults", "peak_rss_bytes")},
+                "peak_memory_bytes": max(mem) if mem else None}
 
 
 def matmul_peak(dtype: str, n: int = 4096) -> float:

@@ -12,6 +12,7 @@ Weights: the torch worker builds the random-weight reference pair and writes the
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gc
 import multiprocessing
@@ -32,7 +33,9 @@ class WorkerError(RuntimeError):
 # Each runs inside a worker: ``state`` is that worker's dict (models, params, runners).
 
 
-def configure_jax(state: dict, conv: str) -> dict:
+def configure_jax(state: dict, conv: str, env_keys: list) -> dict:
+    """The conv algorithm and the persistent cache; returns the device, versions and the values
+    of ``env_keys`` as this worker sees them."""
     import jax
 
     from ssd_jax import compile_cache, winograd
@@ -40,15 +43,17 @@ def configure_jax(state: dict, conv: str) -> dict:
     winograd.set_conv_algorithm(conv)
     compile_cache.enable()
     return {"jax_backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
-            "jax": jax.__version__, "jax_conv_algorithm": conv}
+            "jax": jax.__version__, "jax_conv_algorithm": conv,
+            "jax_worker_env": {k: os.environ.get(k) for k in env_keys}}
 
 
-def configure_torch(state: dict, threads: int | None) -> dict:
+def configure_torch(state: dict, threads: int | None, env_keys: list) -> dict:
     import torch
 
     if threads:
         torch.set_num_threads(threads)
-    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads(),
+            "torch_worker_env": {k: os.environ.get(k) for k in env_keys}}
 
 
 def matmul_peak(state: dict, dtype: str) -> float:
@@ -131,7 +136,7 @@ def torch_train(state: dict, dtype: str, remat: bool, b: int, h: int, w: int, la
     return _add(state, tr.torch_train(state["ref"], dtype, remat, tr.train_batch(b, h, w), layout)), None
 
 
-def once(state: dict, name: str, cpu: bool) -> tuple[float, int | None]:
+def once(state: dict, name: str, cpu: bool) -> tuple[float, int | None, dict]:
     return state["runners"][name].once(cpu, record=False)
 
 
@@ -147,10 +152,9 @@ COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak,
 # ------------------------------------------------------------------------------------------ hosts
 
 
-def serve(conn, env: dict) -> None:
+def serve(conn) -> None:
     """A worker's loop: ``(command, args)`` in, ``("ok", value)`` or ``("error", traceback)`` out,
     until ``None``."""
-    os.environ.update(env)
     state: dict = {}
     while (msg := conn.recv()) is not None:
         command, args = msg
@@ -161,15 +165,33 @@ def serve(conn, env: dict) -> None:
     conn.close()
 
 
+@contextlib.contextmanager
+def _environment(env: dict):
+    """``os.environ`` with ``env`` on top, for the duration (a spawned child inherits it at exec
+    time, as variables read once at start-up such as ``GLIBC_TUNABLES`` need)."""
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 class Worker:
-    """A spawned process (no state shared with this one) that runs ``COMMANDS`` on request."""
+    """A spawned process (no state shared with this one) that runs ``COMMANDS`` on request;
+    ``env`` is added to its environment from its start."""
 
     def __init__(self, name: str, env: dict | None = None):
         ctx = multiprocessing.get_context("spawn")
         self.name = name
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=serve, args=(child, env or {}), name=f"eval.timing {name}", daemon=True)
-        self._proc.start()
+        self._proc = ctx.Process(target=serve, args=(child,), name=f"eval.timing {name}", daemon=True)
+        with _environment(env or {}):
+            self._proc.start()
         child.close()
 
     def request(self, command: str, *args):
@@ -218,9 +240,8 @@ class RemoteRunner(tr.Runner):
 
     worker: object = None
 
-    def once(self, cpu: bool, record: bool = True) -> tuple[float, int | None]:
-        dt, mem = self.worker.request("once", self.name, cpu)
+    def once(self, cpu: bool, record: bool = True) -> tuple[float, int | None, dict]:
+        dt, mem, counters = self.worker.request("once", self.name, cpu)
         if record:
-            self.times.append(dt)
-            self.memory.append(mem)
-        return dt, mem
+            self.record(dt, mem, counters)
+        return dt, mem, counters

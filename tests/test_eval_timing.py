@@ -12,9 +12,11 @@ from eval.timing_workers import Worker, WorkerError, _load_leaves, _save_leaves
 def test_timing_harness_writes_interleaved_figures(tmp_path):
     out = tmp_path / "timing.json"
     assert main(["--unet", "tiny", "--sizes", "32x32", "--warmup", "1", "--repeats", "2",
-                 "--train", "--train-unet", "tiny", "--train-size", "32x32", "--second-process", "--json", str(out)]) == 0
+                 "--train", "--train-unet", "tiny", "--train-size", "32x32", "--second-process", "--json", str(out),
+                 "--worker-env", "SSD_JAX_TIMING_PROBE=a=b"]) == 0
     rep = json.loads(out.read_text())
     assert rep["machine"]["processes"] == "a JAX and a torch worker"
+    assert rep["machine"]["jax_worker_env"] == rep["machine"]["torch_worker_env"] == {"SSD_JAX_TIMING_PROBE": "a=b"}
     fwd = {(r["setting"], r["runner"]): r for r in rep["forward"]}
     assert {s for s, _ in fwd} == {"32x32 float32 b1"}
     for setting in ("32x32 float32 b1",):
@@ -22,6 +24,8 @@ def test_timing_harness_writes_interleaved_figures(tmp_path):
         torch_rows = [fwd[(setting, f"torch float32 {lay}")] for lay in ("nchw", "channels_last")]
         assert jax_row["stats"]["n"] == 2 and jax_row["flops"] > 0 and jax_row["compile_s"] > 0
         assert len(jax_row["stats"]["times_s"]) == 2 and all(t > 0 for t in jax_row["stats"]["times_s"])
+        assert len(jax_row["stats"]["user_s"]) == len(jax_row["stats"]["system_s"]) == 2
+        assert sum(jax_row["stats"]["user_s"]) > 0 and len(jax_row["stats"]["minor_faults"]) == 2
         best = min(t["stats"]["median_s"] for t in torch_rows)
         assert abs(jax_row["ratio"] - jax_row["stats"]["median_s"] / best) < 1e-12
     train = {r["runner"]: r for r in rep["train"]}
@@ -48,6 +52,13 @@ def test_weights_round_trip_through_the_folder(tmp_path):
     assert back.keys() == tree.keys() and back["unet"]["conv_in"].keys() == {"kernel", "bias"}
     np.testing.assert_array_equal(back["unet"]["conv_in"]["kernel"], tree["unet"]["conv_in"]["kernel"])
     assert back["text_embedding"].shape == (3, 4) and back["text_embedding"].dtype == np.float32
+
+
+def test_worker_env_must_be_key_value_and_needs_workers(tmp_path):
+    with pytest.raises(SystemExit, match="not KEY=VALUE"):
+        main(["--worker-env", "NOEQUALS", "--json", str(tmp_path / "t.json")])
+    with pytest.raises(SystemExit, match="needs the worker processes"):
+        main(["--worker-env", "A=1", "--one-process", "--json", str(tmp_path / "t.json")])
 
 
 def test_worker_failures_name_the_command():
