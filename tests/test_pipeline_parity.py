@@ -54,7 +54,7 @@ def check(folder, ckpt, sizes, name, bf16=False):
         fwd = jax.jit(model.predict)
         for (h, w), (rgb, sp), ref in zip(sizes, data, refs):
             valid = sp > 0
-            depth, rel, deg = fwd(params, jnp.asarray(rgb), jnp.asarray(sp), jnp.asarray(valid),
+            depth, _rel, deg = fwd(params, jnp.asarray(rgb), jnp.asarray(sp), jnp.asarray(valid),
                                   jnp.asarray(sp), jnp.asarray(valid))
             err = float(np.abs(np.asarray(depth) - ref).max() / np.abs(ref).max())
             REPORT[f"{name} {dtype} {h}x{w}"] = err
