@@ -1,9 +1,10 @@
 """The frameworks of ``eval.timing``, each in its own spawned worker process.
 
 The benchmark interleaves calls (JAX, torch, torch channels_last, JAX, ...) one at a time, so the
-worker that is not called sits idle in a pipe read. Two processes keep torch's thread pool,
-allocator and page state out of JAX's process and the other way round: in one process, a JAX train
-step on the 2-core CPU ran 15-30% slower right after torch's work than alone. ``LocalWorker`` hosts
+worker that is not called sits idle in a pipe read. A process each keeps the frameworks' thread
+pools, allocators and imports apart, as users run them, and lets ``--worker-env`` give both the
+same start-up environment (e.g. glibc malloc tunables: on CPU, JAX's time there is mostly page
+faults, which a separate process alone does not remove; see the README). ``LocalWorker`` hosts
 both in the calling process instead (``--one-process``, to compare).
 
 Weights: the torch worker builds the random-weight reference pair and writes the Flax params, one
