@@ -84,32 +84,89 @@ def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
     return jnp.stack([_combine(g[p], [rows[i][q] for i in range(3)]) for p in range(a) for q in range(a)], 0)
 
 
+def _tiles(x: jax.Array, m: int) -> tuple[list[list[jax.Array]], int, int]:
+    """The overlapping ``(m + 2) x (m + 2)`` input tiles at stride ``m`` of zero-padded ``x``, as one
+    ``[B, nh, nw, C]`` array per tap ``(i, j)``, and the tile grid ``(nh, nw)``."""
+    _, h, w, _ = x.shape
+    a, nh, nw = m + 2, -(-h // m), -(-w // m)
+    xp = jnp.pad(x, ((0, 0), (1, m * nh + 1 - h), (1, m * nw + 1 - w), (0, 0)))
+    return [[xp[:, i: i + m * nh: m, j: j + m * nw: m, :] for j in range(a)] for i in range(a)], nh, nw
+
+
+def _untile(taps: list[list[jax.Array]], m: int, h: int, w: int) -> jax.Array:
+    """The transpose of ``_tiles``: tap ``(i, j)`` of tile ``(P, Q)`` adds into padded pixel
+    ``(m P + i, m Q + j)``; ``[B, H, W, C]``. Summed per phase ``(i mod m, j mod m)`` with whole-tile
+    shifts, then interleaved by a reshape (autodiff's transpose of the strided slices is one
+    interior-padded pad per tap, which runs ~10% slower through a conv's backward on XLA:CPU)."""
+    a = m + 2
+    b, nh, nw, c = taps[0][0].shape
+    phases = []
+    for ri in range(m):
+        row = []
+        for rj in range(m):
+            terms = [jnp.pad(taps[m * di + ri][m * dj + rj], ((0, 0), (di, 1 - di), (dj, 1 - dj), (0, 0)))
+                     for di in range(2) for dj in range(2) if m * di + ri < a and m * dj + rj < a]
+            row.append(sum(terms[1:], terms[0]))
+        phases.append(jnp.stack(row, 3))  # [B, nh + 1, nw + 1, m, C]
+    padded = jnp.stack(phases, 2).reshape(b, m * (nh + 1), m * (nw + 1), c)
+    return padded[:, 1:1 + h, 1:1 + w]
+
+
+def _transform_2d(matrix: np.ndarray, grid: list[list[jax.Array]]) -> list[list[jax.Array]]:
+    """``M X M^T`` on a grid of arrays: ``out[p][q] = sum_ij M[p, i] M[q, j] X[i][j]``."""
+    rows = [[_combine(matrix[q], grid[i]) for q in range(matrix.shape[0])] for i in range(len(grid))]
+    return [[_combine(matrix[p], [rows[i][q] for i in range(len(grid))]) for q in range(matrix.shape[0])]
+            for p in range(matrix.shape[0])]
+
+
+def _flat(grid: list[list[jax.Array]]) -> jax.Array:
+    """A grid of ``[B, nh, nw, C]`` arrays -> ``[taps, B * nh * nw, C]``."""
+    stacked = jnp.stack([g for row in grid for g in row], 0)
+    return stacked.reshape(stacked.shape[0], -1, stacked.shape[-1])
+
+
+def _grid(flat: jax.Array, a: int, b: int, nh: int, nw: int) -> list[list[jax.Array]]:
+    """The inverse of ``_flat``."""
+    full = flat.reshape(a, a, b, nh, nw, flat.shape[-1])
+    return [[full[i, j] for j in range(a)] for i in range(a)]
+
+
 def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     """``[B, H, W, Cin]`` * ``[3, 3, Cin, Cout]`` (stride 1, zero padding 1) -> ``[B, H, W, Cout]``."""
     bt, _, at = _MATRICES[m]
-    a = m + 2
-    b, h, w, c = x.shape
-    nh, nw = -(-h // m), -(-w // m)
-    xp = jnp.pad(x, ((0, 0), (1, m * nh + 1 - h), (1, m * nw + 1 - w), (0, 0)))
-    d = [[xp[:, i: i + m * nh: m, j: j + m * nw: m, :] for j in range(a)] for i in range(a)]
-    rows = [[_combine(bt[p], [d[i][j] for i in range(a)]) for p in range(a)] for j in range(a)]
-    v = [[_combine(bt[q], [rows[j][p] for j in range(a)]) for q in range(a)] for p in range(a)]
-    v = jnp.stack([v[p][q] for p in range(a) for q in range(a)], 0).reshape(a * a, b * nh * nw, c)
-    u = kernel_transform(kernel, m)
-    prod = jnp.einsum("tpc,tcd->tpd", v, u).reshape(a, a, b, nh, nw, -1)
-    cols = [[_combine(at[o], [prod[i, j] for i in range(a)]) for o in range(m)] for j in range(a)]
-    y = [[_combine(at[p], [cols[j][o] for j in range(a)]) for p in range(m)] for o in range(m)]
+    b, h, w, _ = x.shape
+    d, nh, nw = _tiles(x, m)
+    v = _flat(_transform_2d(bt, d))
+    prod = _grid(jnp.einsum("tpc,tcd->tpd", v, kernel_transform(kernel, m)), m + 2, b, nh, nw)
+    y = _transform_2d(at, prod)
     y = jnp.stack([jnp.stack([y[o][p] for p in range(m)], 3) for o in range(m)], 2)  # [B, nh, m, nw, m, C]
     return y.reshape(b, m * nh, m * nw, -1)[:, :h, :w]
+
+
+def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int = 2) -> tuple[jax.Array, jax.Array]:
+    """``(dx, dkernel)`` of ``winograd_conv3x3`` for the output cotangent ``dy`` ``[B, H, W, Cout]``,
+    written out: each transform's transpose, the output tiles as a reshape and ``_untile``."""
+    bt, g, at = _MATRICES[m]
+    a = m + 2
+    b, h, w, c = x.shape
+    d, nh, nw = _tiles(x, m)
+    v = _flat(_transform_2d(bt, d))
+    dyp = jnp.pad(dy, ((0, 0), (0, m * nh - h), (0, m * nw - w), (0, 0))).reshape(b, nh, m, nw, m, -1)
+    dprod = _flat(_transform_2d(at.T, [[dyp[:, :, o, :, p] for p in range(m)] for o in range(m)]))
+    dv = _grid(jnp.einsum("tpd,tcd->tpc", dprod, kernel_transform(kernel, m)), a, b, nh, nw)
+    du = jnp.einsum("tpc,tpd->tcd", v, dprod).reshape(a, a, c, -1)
+    dkernel = _transform_2d(g.T, [[du[p, q] for q in range(a)] for p in range(a)])
+    dkernel = jnp.stack([jnp.stack(row, 0) for row in dkernel], 0)
+    return _untile(_transform_2d(bt.T, dv), m, h, w), dkernel.astype(kernel.dtype)
 
 
 @jax.custom_vjp
 def winograd_conv3x3_f4(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """F(4x4, 3x3) forward with the gradient of the F(2x2, 3x3) formulation.
 
-    Both compute the same convolution, so either's vjp is its gradient; F4's own autodiff
-    backward runs about 2x slower than F2's on XLA:CPU (its transforms have wider fan-in), so the
-    backward recomputes with F2: inference gets F4's speed, training F2's.
+    Both compute the same convolution, so either's vjp is its gradient; F4's backward runs about
+    2x slower than F2's on XLA:CPU (its transforms have wider fan-in), so the backward is F2's,
+    written out (``winograd_conv3x3_vjp``): inference gets F4's speed, training F2's.
     """
     return winograd_conv3x3(x, kernel, 4)
 
@@ -119,9 +176,7 @@ def _f4_fwd(x, kernel):
 
 
 def _f4_bwd(residuals, dy):
-    x, kernel = residuals
-    _, vjp = jax.vjp(lambda a, b: winograd_conv3x3(a, b, 2), x, kernel)
-    return vjp(dy)
+    return winograd_conv3x3_vjp(*residuals, dy, 2)
 
 
 winograd_conv3x3_f4.defvjp(_f4_fwd, _f4_bwd)

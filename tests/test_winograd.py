@@ -78,15 +78,28 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
         winograd.set_conv_algorithm("fft")
 
 
-def test_f4_forward_with_f2_gradient():
+@pytest.mark.parametrize("shape", [(1, 12, 10, 16), (2, 7, 9, 16)])  # even and odd sizes (partial tiles)
+def test_f4_forward_with_f2_gradient(shape):
     rng = np.random.default_rng(3)
-    x = jnp.asarray(rng.standard_normal((1, 12, 10, 16)), jnp.float32)
+    x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
     k = jnp.asarray(rng.standard_normal((3, 3, 16, 8)) / 12, jnp.float32)
     np.testing.assert_array_equal(winograd.winograd_conv3x3_f4(x, k), winograd.winograd_conv3x3(x, k, 4))
-    w = jnp.asarray(rng.standard_normal((1, 12, 10, 8)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((*shape[:3], 8)), jnp.float32)
     got = jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3_f4(a, b) * w), (0, 1))(x, k)
     want = jax.grad(lambda a, b: jnp.sum(direct(a, b) * w), (0, 1))(x, k)
     assert all(rel(g, r) < 5e-6 for g, r in zip(got, want))
+
+
+@pytest.mark.parametrize("m", [2, 4])
+def test_written_out_vjp_equals_autodiff(m):
+    """``winograd_conv3x3_vjp`` (the F4 path's backward) against autodiff of the same transforms."""
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.standard_normal((2, 11, 6, 8)), jnp.float32)
+    k = jnp.asarray(rng.standard_normal((3, 3, 8, 4)) / 9, jnp.float32)
+    dy = jnp.asarray(rng.standard_normal((2, 11, 6, 4)), jnp.float32)
+    _, vjp = jax.vjp(lambda a, b: winograd.winograd_conv3x3(a, b, m), x, k)
+    for got, want in zip(winograd.winograd_conv3x3_vjp(x, k, dy, m), vjp(dy)):
+        assert got.shape == want.shape and rel(got, want) < 1e-5
 
 
 def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():
