@@ -8,6 +8,7 @@ the torch runners only, so that the JAX worker process never loads it.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import resource
@@ -76,16 +77,13 @@ class Runner:
         if self.reset_memory:
             self.reset_memory()
         r0 = resource.getrusage(resource.RUSAGE_SELF)
-        if cpu:
-            with PeakRSS() as m:
-                t0 = time.perf_counter()
-                self.call()
-                dt = time.perf_counter() - t0
-            mem, peak_rss = m.growth, m.peak
-        else:
+        with PeakRSS() if cpu else contextlib.nullcontext() as m:
             t0 = time.perf_counter()
             self.call()
             dt = time.perf_counter() - t0
+        if cpu:
+            mem, peak_rss = m.growth, m.peak
+        else:
             mem, peak_rss = self.device_peak() if self.device_peak else None, None
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         counters = {"user_s": r1.ru_utime - r0.ru_utime, "system_s": r1.ru_stime - r0.ru_stime,

@@ -22,6 +22,7 @@ import traceback
 from pathlib import Path
 
 import numpy as np
+from flax import traverse_util
 
 from . import timing_runners as tr
 
@@ -61,25 +62,18 @@ def matmul_peak(state: dict, dtype: str) -> float:
     return tr.matmul_peak(dtype)
 
 
-def _save_leaves(tree: dict, folder: Path, prefix: str = "") -> None:
-    for key, value in tree.items():
-        if isinstance(value, dict):
-            _save_leaves(value, folder, f"{prefix}{key}/")
-        else:
-            path = folder / f"{prefix}{key}.npy"
-            path.parent.mkdir(parents=True, exist_ok=True)
-            np.save(path, np.asarray(value, np.float32))
+def _save_leaves(tree: dict, folder: Path) -> None:
+    """Each leaf of a nested param dict as ``folder/<key path>.npy`` (float32)."""
+    for key, value in traverse_util.flatten_dict(tree, sep="/").items():
+        path = folder / f"{key}.npy"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, np.asarray(value, np.float32))
 
 
 def _load_leaves(folder: Path) -> dict:
-    tree: dict = {}
-    for path in sorted(folder.rglob("*.npy")):
-        *groups, leaf = path.relative_to(folder).with_suffix("").parts
-        node = tree
-        for g in groups:
-            node = node.setdefault(g, {})
-        node[leaf] = np.load(path)
-    return tree
+    """The nested dict that ``_save_leaves`` wrote to ``folder``."""
+    flat = {path.relative_to(folder).with_suffix("").as_posix(): np.load(path) for path in folder.rglob("*.npy")}
+    return traverse_util.unflatten_dict(flat, sep="/")
 
 
 def build_torch(state: dict, unet: str, seed: int, folder: str | None, cuda: bool):
