@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ssd_jax import host_malloc
 from ssd_jax.metrics import mae_rmse
 
 from .layout import EvalSet, LayoutError
@@ -179,4 +180,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    host_malloc.reexec_with_kept_heap()
     sys.exit(main())

@@ -31,6 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from ssd_jax import host_malloc
+
 from . import timing_workers
 from .timing_runners import model_configs
 
@@ -241,7 +243,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                "cpu_count": os.cpu_count(), "processes": "one" if args.one_process else "a JAX and a torch worker",
                "worker_env": env}
-    env_keys = sorted(env)
+    env_keys = sorted({*env, "GLIBC_TUNABLES", host_malloc.OPT_OUT})
     machine.update(jax_worker.request("configure_jax", args.conv, env_keys))
     gpu = machine["jax_backend"] == "gpu"
     cpu_mode = not gpu
@@ -311,4 +313,5 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 
 
 if __name__ == "__main__":
+    host_malloc.reexec_with_kept_heap()
     sys.exit(main())

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from . import host_malloc
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
@@ -85,4 +87,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    host_malloc.reexec_with_kept_heap()
     sys.exit(main())

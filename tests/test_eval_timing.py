@@ -16,7 +16,9 @@ def test_timing_harness_writes_interleaved_figures(tmp_path):
                  "--worker-env", "SSD_JAX_TIMING_PROBE=a=b"]) == 0
     rep = json.loads(out.read_text())
     assert rep["machine"]["processes"] == "a JAX and a torch worker"
-    assert rep["machine"]["jax_worker_env"] == rep["machine"]["torch_worker_env"] == {"SSD_JAX_TIMING_PROBE": "a=b"}
+    env = rep["machine"]["jax_worker_env"]
+    assert env == rep["machine"]["torch_worker_env"] and env["SSD_JAX_TIMING_PROBE"] == "a=b"
+    assert "GLIBC_TUNABLES" in env  # the malloc setting each worker ran under is always recorded
     fwd = {(r["setting"], r["runner"]): r for r in rep["forward"]}
     assert {s for s, _ in fwd} == {"32x32 float32 b1"}
     for setting in ("32x32 float32 b1",):

@@ -1,0 +1,95 @@
+"""The kept-heap re-run of the command-line entry points: when it applies, and that it removes
+XLA:CPU's per-call page faults."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from ssd_jax import host_malloc
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_kept_heap_environment_applies_only_where_it_should():
+    base = {"PATH": "/bin", "HOME": "/root"}
+    env = host_malloc.kept_heap_environment(base, (2, 36), on_cpu=True)
+    assert env == {**base, "GLIBC_TUNABLES": host_malloc.TUNABLES + host_malloc.HUGETLB}
+    assert "mmap_max=0" in env["GLIBC_TUNABLES"] and base == {"PATH": "/bin", "HOME": "/root"}
+    # glibc without the hugetlb tunable (< 2.35) gets the rest.
+    assert host_malloc.kept_heap_environment(base, (2, 31), True)["GLIBC_TUNABLES"] == host_malloc.TUNABLES
+    # Nothing changes: not glibc, glibc without tunables, an accelerator, the user's own tunables
+    # (or this module's after the re-run), or the opt-out.
+    assert host_malloc.kept_heap_environment(base, None, True) is None
+    assert host_malloc.kept_heap_environment(base, (2, 25), True) is None
+    assert host_malloc.kept_heap_environment(base, (2, 36), False) is None
+    assert host_malloc.kept_heap_environment({**base, "GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, (2, 36), True) is None
+    assert host_malloc.kept_heap_environment({**base, host_malloc.OPT_OUT: "1"}, (2, 36), True) is None
+    assert host_malloc.kept_heap_environment({**base, host_malloc.OPT_OUT: "0"}, (2, 36), True) is not None
+
+
+def test_jax_platform_guess(monkeypatch):
+    assert host_malloc.jax_runs_on_cpu({"JAX_PLATFORMS": "cpu"})
+    assert not host_malloc.jax_runs_on_cpu({"JAX_PLATFORMS": "cuda,cpu"})
+
+    def installed(name):
+        if name == "jax-cuda12-plugin":
+            return object()
+        raise host_malloc.importlib.metadata.PackageNotFoundError(name)
+
+    monkeypatch.setattr(host_malloc.importlib.metadata, "distribution", installed)
+    assert not host_malloc.jax_runs_on_cpu({})
+    assert host_malloc.jax_runs_on_cpu({"JAX_PLATFORMS": "cpu"})
+
+
+# A jitted function with a 64 MB temporary (the transposed input), above glibc's largest dynamic
+# mmap threshold (32 MB): by default every call maps and faults it in again.
+PROBE = textwrap.dedent("""
+    import json, os, resource, sys
+    from ssd_jax import host_malloc
+    print(json.dumps({"pid": os.getpid(), "tunables": os.environ.get("GLIBC_TUNABLES")}), flush=True)
+    host_malloc.reexec_with_kept_heap()
+    import jax, jax.numpy as jnp
+    f = jax.jit(lambda y, w: jnp.sum((y.T + 1.0) @ w))
+    y, w = jnp.ones((4096, 4096)), jnp.ones((4096, 2))
+    temp = f.lower(y, w).compile().memory_analysis().temp_size_in_bytes
+    faults = []
+    for _ in range(4):
+        r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+        jax.block_until_ready(f(y, w))
+        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
+    print(json.dumps({"pid": os.getpid(), "argv": sys.argv[1:], "tunables": os.environ.get("GLIBC_TUNABLES"),
+                      "temp_pages": temp // 4096, "faults": faults}))
+""")
+
+
+def _probe(tmp_path, **env):
+    script = tmp_path / "probe.py"
+    script.write_text(PROBE)
+    environ = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", host_malloc.OPT_OUT)}
+    environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **env)
+    run = subprocess.run([sys.executable, str(script), "--an", "argument"], env=environ, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    lines = [json.loads(line) for line in run.stdout.strip().splitlines()]
+    return lines, run.stderr
+
+
+@pytest.mark.skipif(host_malloc.glibc_version() is None or host_malloc.glibc_version() < (2, 26),
+                    reason="glibc malloc tunables only")
+def test_reexec_keeps_the_heap_and_stops_the_page_faults(tmp_path):
+    (parent, child, kept), stderr = _probe(tmp_path)
+    # The same process (exec, not a child) with the tunables, its arguments kept.
+    assert parent["tunables"] is None and parent["pid"] == child["pid"] == kept["pid"]
+    assert "re-running with GLIBC_TUNABLES=" in stderr and host_malloc.OPT_OUT in stderr
+    assert kept["tunables"].startswith(host_malloc.TUNABLES) and kept["argv"] == ["--an", "argument"]
+    assert kept["temp_pages"] >= 16384  # the 64 MB temporary
+    (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})
+    assert default["tunables"] is None and "re-running" not in stderr
+    # glibc's default faults the temporary in on every call; the kept heap reuses it.
+    assert min(default["faults"][1:]) > default["temp_pages"] // 2
+    assert max(kept["faults"][1:]) < kept["temp_pages"] // 20
