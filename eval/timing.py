@@ -16,7 +16,9 @@ torch's faster layout. JAX compile time is reported apart. FLOPs come from XLA's
 the compiled function; achieved FLOP/s = FLOPs / median latency, next to a measured matmul peak.
 Peak memory: device allocator peaks on GPU; on CPU the resident-set growth of the worker during
 the call. ``--train`` times one optimizer step (forward + backward + AdamW update, accumulation 1)
-the same way. Results go to stdout and ``--json``.
+the same way. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the
+kept-heap malloc settings (``ssd_jax.host_malloc``), which both workers inherit;
+``SSD_JAX_DEFAULT_MALLOC=1`` times glibc's defaults instead.
 """
 
 from __future__ import annotations
@@ -201,7 +203,7 @@ def main(argv=None) -> int:
                     help="run JAX and torch in this one process instead of a worker process each")
     ap.add_argument("--worker-env", action="append", default=[], metavar="KEY=VALUE",
                     help="an environment variable for both worker processes from their start (repeatable), "
-                         "e.g. the README's GLIBC_TUNABLES=... that keeps XLA's freed memory in the process")
+                         "e.g. GLIBC_TUNABLES=... (replacing the kept-heap value they inherit on CPU)")
     ap.add_argument("--no-forward", action="store_true", help="skip the forward benchmark")
     ap.add_argument("--train", action="store_true", help="also time one optimizer step")
     ap.add_argument("--train-size", default="256x256")
