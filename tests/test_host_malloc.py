@@ -73,7 +73,7 @@ def _probe(tmp_path, **env):
     environ = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", host_malloc.OPT_OUT)}
     environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **env)
     run = subprocess.run([sys.executable, str(script), "--an", "argument"], env=environ, capture_output=True,
-                         text=True, timeout=300)
+                         text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stderr[-3000:]
     lines = [json.loads(line) for line in run.stdout.strip().splitlines()]
     return lines, run.stderr
