@@ -79,9 +79,8 @@ def _combine(coefficients, values):
 def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
     """``G k G^T`` per (Cin, Cout): ``[3, 3, Cin, Cout]`` -> ``[(m + 2)^2, Cin, Cout]``, as unrolled
     sums of the 9 taps (one fused pass; an einsum here costs a transpose of the kernel)."""
-    g, a = _MATRICES[m][1], m + 2
-    rows = [[_combine(g[q], [kernel[i, j] for j in range(3)]) for q in range(a)] for i in range(3)]
-    return jnp.stack([_combine(g[p], [rows[i][q] for i in range(3)]) for p in range(a) for q in range(a)], 0)
+    grid = _transform_2d(_MATRICES[m][1], [[kernel[i, j] for j in range(3)] for i in range(3)])
+    return jnp.stack([tap for row in grid for tap in row], 0)
 
 
 def _tiles(x: jax.Array, m: int) -> tuple[list[list[jax.Array]], int, int]:
@@ -99,7 +98,6 @@ def _untile(taps: list[list[jax.Array]], m: int, h: int, w: int) -> jax.Array:
     shifts, then interleaved by a reshape (autodiff's transpose of the strided slices is one
     interior-padded pad per tap, which runs ~10% slower through a conv's backward on XLA:CPU)."""
     a = m + 2
-    b, nh, nw, c = taps[0][0].shape
     phases = []
     for ri in range(m):
         row = []
@@ -107,9 +105,16 @@ def _untile(taps: list[list[jax.Array]], m: int, h: int, w: int) -> jax.Array:
             terms = [jnp.pad(taps[m * di + ri][m * dj + rj], ((0, 0), (di, 1 - di), (dj, 1 - dj), (0, 0)))
                      for di in range(2) for dj in range(2) if m * di + ri < a and m * dj + rj < a]
             row.append(sum(terms[1:], terms[0]))
-        phases.append(jnp.stack(row, 3))  # [B, nh + 1, nw + 1, m, C]
-    padded = jnp.stack(phases, 2).reshape(b, m * (nh + 1), m * (nw + 1), c)
-    return padded[:, 1:1 + h, 1:1 + w]
+        phases.append(row)
+    return _interleave(phases)[:, 1:1 + h, 1:1 + w]
+
+
+def _interleave(grid: list[list[jax.Array]]) -> jax.Array:
+    """An ``m x m`` grid of ``[B, n1, n2, C]`` arrays -> ``[B, m n1, m n2, C]`` with
+    ``out[:, m P + o, m Q + p] = grid[o][p][:, P, Q]`` (a stack and a reshape)."""
+    m = len(grid)
+    b, n1, n2, c = grid[0][0].shape
+    return jnp.stack([jnp.stack(row, 3) for row in grid], 2).reshape(b, m * n1, m * n2, c)
 
 
 def _transform_2d(matrix: np.ndarray, grid: list[list[jax.Array]]) -> list[list[jax.Array]]:
@@ -138,9 +143,7 @@ def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     d, nh, nw = _tiles(x, m)
     v = _flat(_transform_2d(bt, d))
     prod = _grid(jnp.einsum("tpc,tcd->tpd", v, kernel_transform(kernel, m)), m + 2, b, nh, nw)
-    y = _transform_2d(at, prod)
-    y = jnp.stack([jnp.stack([y[o][p] for p in range(m)], 3) for o in range(m)], 2)  # [B, nh, m, nw, m, C]
-    return y.reshape(b, m * nh, m * nw, -1)[:, :h, :w]
+    return _interleave(_transform_2d(at, prod))[:, :h, :w]
 
 
 def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int = 2) -> tuple[jax.Array, jax.Array]:
