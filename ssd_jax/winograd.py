@@ -76,27 +76,44 @@ def _combine(coefficients, values):
     return out
 
 
+def _stack_combine(matrix: np.ndarray, taps: list[jax.Array], axis: int) -> jax.Array:
+    """``out.take(p, axis) = sum_i matrix[p, i] taps[i]``: one 1-D transform, stacked on ``axis``.
+    Fed by slices of one array, each such transform is one XLA fusion."""
+    return jnp.stack([_combine(matrix[p], taps) for p in range(matrix.shape[0])], axis)
+
+
+def _taps(x: jax.Array, axis: int) -> list[jax.Array]:
+    return [lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
+
+
 def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
     """``G k G^T`` per (Cin, Cout): ``[3, 3, Cin, Cout]`` -> ``[(m + 2)^2, Cin, Cout]``, as unrolled
-    sums of the 9 taps (one fused pass; an einsum here costs a transpose of the kernel)."""
-    grid = _transform_2d(_MATRICES[m][1], [[kernel[i, j] for j in range(3)] for i in range(3)])
-    return jnp.stack([tap for row in grid for tap in row], 0)
+    sums of the taps, rows then columns (an einsum here costs a transpose of the kernel)."""
+    g = _MATRICES[m][1]
+    rows = _stack_combine(g, _taps(kernel, 0), 0)
+    full = _stack_combine(g, _taps(rows, 1), 1)
+    return full.reshape(-1, *kernel.shape[2:])
 
 
-def _tiles(x: jax.Array, m: int) -> tuple[list[list[jax.Array]], int, int]:
-    """The overlapping ``(m + 2) x (m + 2)`` input tiles at stride ``m`` of zero-padded ``x``, as one
-    ``[B, nh, nw, C]`` array per tap ``(i, j)``, and the tile grid ``(nh, nw)``."""
-    _, h, w, _ = x.shape
+def _input_transform(x: jax.Array, m: int) -> tuple[jax.Array, int, int]:
+    """``B^T d B`` on the overlapping ``(m + 2) x (m + 2)`` tiles at stride ``m`` of zero-padded
+    ``x`` ``[B, H, W, C]``: ``([(m + 2)^2, B * nh * nw, C], nh, nw)``. Rows then columns, each pass
+    taking its taps as strided slices (two fused passes, not one per tap)."""
+    bt = _MATRICES[m][0]
+    b, h, w, c = x.shape
     a, nh, nw = m + 2, -(-h // m), -(-w // m)
     xp = jnp.pad(x, ((0, 0), (1, m * nh + 1 - h), (1, m * nw + 1 - w), (0, 0)))
-    return [[xp[:, i: i + m * nh: m, j: j + m * nw: m, :] for j in range(a)] for i in range(a)], nh, nw
+    rows = _stack_combine(bt, [lax.slice_in_dim(xp, i, i + m * (nh - 1) + 1, m, 1) for i in range(a)], 0)
+    full = _stack_combine(bt, [lax.slice_in_dim(rows, j, j + m * (nw - 1) + 1, m, 3) for j in range(a)], 1)
+    return full.reshape(a * a, b * nh * nw, c), nh, nw
 
 
 def _untile(taps: list[list[jax.Array]], m: int, h: int, w: int) -> jax.Array:
-    """The transpose of ``_tiles``: tap ``(i, j)`` of tile ``(P, Q)`` adds into padded pixel
-    ``(m P + i, m Q + j)``; ``[B, H, W, C]``. Summed per phase ``(i mod m, j mod m)`` with whole-tile
-    shifts, then interleaved by a reshape (autodiff's transpose of the strided slices is one
-    interior-padded pad per tap, which runs ~10% slower through a conv's backward on XLA:CPU)."""
+    """The transpose of the tiling in ``_input_transform``: tap ``(i, j)`` ``[B, nh, nw, C]`` of
+    tile ``(P, Q)`` adds into padded pixel ``(m P + i, m Q + j)``; ``[B, H, W, C]``. Summed per
+    phase ``(i mod m, j mod m)`` with whole-tile shifts, then interleaved by a reshape (autodiff's
+    transpose of the strided slices is one interior-padded pad per tap, which runs ~10% slower
+    through a conv's backward on XLA:CPU)."""
     a = m + 2
     phases = []
     for ri in range(m):
@@ -117,50 +134,34 @@ def _interleave(grid: list[list[jax.Array]]) -> jax.Array:
     return jnp.stack([jnp.stack(row, 3) for row in grid], 2).reshape(b, m * n1, m * n2, c)
 
 
-def _transform_2d(matrix: np.ndarray, grid: list[list[jax.Array]]) -> list[list[jax.Array]]:
-    """``M X M^T`` on a grid of arrays: ``out[p][q] = sum_ij M[p, i] M[q, j] X[i][j]``."""
-    rows = [[_combine(matrix[q], grid[i]) for q in range(matrix.shape[0])] for i in range(len(grid))]
-    return [[_combine(matrix[p], [rows[i][q] for i in range(len(grid))]) for q in range(matrix.shape[0])]
-            for p in range(matrix.shape[0])]
-
-
-def _flat(grid: list[list[jax.Array]]) -> jax.Array:
-    """A grid of ``[B, nh, nw, C]`` arrays -> ``[taps, B * nh * nw, C]``."""
-    stacked = jnp.stack([g for row in grid for g in row], 0)
-    return stacked.reshape(stacked.shape[0], -1, stacked.shape[-1])
-
-
-def _grid(flat: jax.Array, a: int, b: int, nh: int, nw: int) -> list[list[jax.Array]]:
-    """The inverse of ``_flat``."""
-    full = flat.reshape(a, a, b, nh, nw, flat.shape[-1])
-    return [[full[i, j] for j in range(a)] for i in range(a)]
-
-
 def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     """``[B, H, W, Cin]`` * ``[3, 3, Cin, Cout]`` (stride 1, zero padding 1) -> ``[B, H, W, Cout]``."""
-    bt, _, at = _MATRICES[m]
+    at = _MATRICES[m][2]
+    a = m + 2
     b, h, w, _ = x.shape
-    d, nh, nw = _tiles(x, m)
-    v = _flat(_transform_2d(bt, d))
-    prod = _grid(jnp.einsum("tpc,tcd->tpd", v, kernel_transform(kernel, m)), m + 2, b, nh, nw)
-    return _interleave(_transform_2d(at, prod))[:, :h, :w]
+    v, nh, nw = _input_transform(x, m)
+    prod = jnp.einsum("tpc,tcd->tpd", v, kernel_transform(kernel, m)).reshape(a, a, b, nh, nw, -1)
+    rows = _stack_combine(at, _taps(prod, 0), 0)
+    out = [[_combine(at[r], _taps(rows[o], 0)) for r in range(m)] for o in range(m)]
+    return _interleave(out)[:, :h, :w]
 
 
 def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int = 2) -> tuple[jax.Array, jax.Array]:
     """``(dx, dkernel)`` of ``winograd_conv3x3`` for the output cotangent ``dy`` ``[B, H, W, Cout]``,
-    written out: each transform's transpose, the output tiles as a reshape and ``_untile``."""
+    written out: each transform's transpose (rows then columns), the output tiles as a reshape and
+    ``_untile``."""
     bt, g, at = _MATRICES[m]
     a = m + 2
     b, h, w, c = x.shape
-    d, nh, nw = _tiles(x, m)
-    v = _flat(_transform_2d(bt, d))
+    v, nh, nw = _input_transform(x, m)
     dyp = jnp.pad(dy, ((0, 0), (0, m * nh - h), (0, m * nw - w), (0, 0))).reshape(b, nh, m, nw, m, -1)
-    dprod = _flat(_transform_2d(at.T, [[dyp[:, :, o, :, p] for p in range(m)] for o in range(m)]))
-    dv = _grid(jnp.einsum("tpd,tcd->tpc", dprod, kernel_transform(kernel, m)), a, b, nh, nw)
+    drows = _stack_combine(at.T, _taps(dyp, 2), 0)  # [a, B, nh, nw, m, Cout]
+    dprod = _stack_combine(at.T, _taps(drows, 4), 1).reshape(a * a, b * nh * nw, -1)
+    dv = jnp.einsum("tpd,tcd->tpc", dprod, kernel_transform(kernel, m)).reshape(a, a, b, nh, nw, c)
+    dd = _stack_combine(bt.T, _taps(_stack_combine(bt.T, _taps(dv, 0), 0), 1), 1)
     du = jnp.einsum("tpc,tpd->tcd", v, dprod).reshape(a, a, c, -1)
-    dkernel = _transform_2d(g.T, [[du[p, q] for q in range(a)] for p in range(a)])
-    dkernel = jnp.stack([jnp.stack(row, 0) for row in dkernel], 0)
-    return _untile(_transform_2d(bt.T, dv), m, h, w), dkernel.astype(kernel.dtype)
+    dkernel = _stack_combine(g.T, _taps(_stack_combine(g.T, _taps(du, 0), 0), 1), 1)
+    return _untile([_taps(row, 0) for row in _taps(dd, 0)], m, h, w), dkernel.astype(kernel.dtype)
 
 
 @jax.custom_vjp
