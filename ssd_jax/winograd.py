@@ -3,7 +3,10 @@
 A stride-1, padding-1 3x3 convolution computed on ``m x m`` output tiles as
 ``A^T [(G k G^T) . (B^T d B)] A``: the channel mixing becomes ``(m + 2)^2`` batched matmuls over
 the tiles, with 2.25x (F(2x2, 3x3)) or 4x (F(4x4, 3x3)) fewer multiplications than the direct
-convolution. The transforms are unrolled sums (zero coefficients skipped) that XLA fuses.
+convolution. Each 2-D transform is two 1-D passes (rows, then columns), each an unrolled sum over
+slices of one array (zero coefficients skipped), stacked into one array, which XLA fuses into one
+kernel per pass. (Summing each of F4's 36 output taps on its own gave one fusion per tap: 6x the
+HLO and a 20-30% slower conv.)
 fp32 error against the direct convolution: ~2e-6 (F2) and ~2e-5 (F4) relative to max |y|.
 
 :func:`conv_general_dilated` has the signature of ``jax.lax.conv_general_dilated`` and is what

@@ -19,18 +19,30 @@ def rel(a, b):
     return float(jnp.abs(a - b).max() / jnp.abs(b).max())
 
 
+# Jitted: run eagerly, the unrolled transforms dispatch (and compile) op by op.
+wconv = jax.jit(winograd.winograd_conv3x3, static_argnums=2)
+wconv_f4 = jax.jit(winograd.winograd_conv3x3_f4)
+
+
+def entry_fusions(fn, *shapes) -> int:
+    """Fusions in the entry computation of ``fn`` compiled for float32 ``shapes``."""
+    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+    hlo = jax.jit(fn).lower(*args).compile().as_text()
+    return hlo[hlo.index("\nENTRY"):].count(" fusion(")
+
+
 @pytest.mark.parametrize("m,bound", [(2, 5e-6), (4, 5e-5)])
 @pytest.mark.parametrize("shape,cout", [((1, 7, 5, 8), 16), ((2, 16, 16, 32), 24), ((1, 9, 13, 64), 64)])
 def test_winograd_equals_direct_conv(m, bound, shape, cout):
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
     k = jnp.asarray(rng.standard_normal((3, 3, shape[-1], cout)) / np.sqrt(9 * shape[-1]), jnp.float32)
-    y = winograd.winograd_conv3x3(x, k, m)
+    y = wconv(x, k, m)
     assert y.shape == (*shape[:3], cout)
     assert rel(y, direct(x, k)) < bound
     # Gradients with respect to the input and the kernel, through the transforms.
     w = jnp.asarray(rng.standard_normal((*shape[:3], cout)), jnp.float32)
-    gx, gk = jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3(a, b, m) * w), (0, 1))(x, k)
+    gx, gk = jax.jit(jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3(a, b, m) * w), (0, 1)))(x, k)
     rx, rk = jax.grad(lambda a, b: jnp.sum(direct(a, b) * w), (0, 1))(x, k)
     assert rel(gx, rx) < bound and rel(gk, rk) < bound
 
@@ -40,7 +52,7 @@ def test_a_wrong_transform_is_caught():
     x = jnp.asarray(rng.standard_normal((1, 8, 8, 8)), jnp.float32)
     k = jnp.asarray(rng.standard_normal((3, 3, 8, 8)), jnp.float32)
     flipped = k[::-1, ::-1]  # correlation vs convolution: the classic mistake
-    assert rel(winograd.winograd_conv3x3(x, flipped, 4), direct(x, k)) > 0.1
+    assert rel(wconv(x, flipped, 4), direct(x, k)) > 0.1
 
 
 def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
@@ -83,9 +95,9 @@ def test_f4_forward_with_f2_gradient(shape):
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
     k = jnp.asarray(rng.standard_normal((3, 3, 16, 8)) / 12, jnp.float32)
-    np.testing.assert_array_equal(winograd.winograd_conv3x3_f4(x, k), winograd.winograd_conv3x3(x, k, 4))
+    np.testing.assert_array_equal(wconv_f4(x, k), wconv(x, k, 4))
     w = jnp.asarray(rng.standard_normal((*shape[:3], 8)), jnp.float32)
-    got = jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3_f4(a, b) * w), (0, 1))(x, k)
+    got = jax.jit(jax.grad(lambda a, b: jnp.sum(winograd.winograd_conv3x3_f4(a, b) * w), (0, 1)))(x, k)
     want = jax.grad(lambda a, b: jnp.sum(direct(a, b) * w), (0, 1))(x, k)
     assert all(rel(g, r) < 5e-6 for g, r in zip(got, want))
 
@@ -98,8 +110,20 @@ def test_written_out_vjp_equals_autodiff(m):
     k = jnp.asarray(rng.standard_normal((3, 3, 8, 4)) / 9, jnp.float32)
     dy = jnp.asarray(rng.standard_normal((2, 11, 6, 4)), jnp.float32)
     _, vjp = jax.vjp(lambda a, b: winograd.winograd_conv3x3(a, b, m), x, k)
-    for got, want in zip(winograd.winograd_conv3x3_vjp(x, k, dy, m), vjp(dy)):
+    written_out = jax.jit(winograd.winograd_conv3x3_vjp, static_argnums=3)
+    for got, want in zip(written_out(x, k, dy, m), vjp(dy)):
         assert got.shape == want.shape and rel(got, want) < 1e-5
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's fusion decisions")
+def test_each_transform_pass_is_one_fusion_on_cpu():
+    """An F4 conv compiles to a handful of fusions (two per transform, the tile slices inside the
+    first pass): one fusion per output tap, as an unrolled sum per tap gave (91 forward, 142 with
+    the backward), made the HLO 6x larger and the conv 20-30% slower on XLA:CPU."""
+    shapes = ((1, 64, 64, 64), (3, 3, 64, 64))
+    assert entry_fusions(winograd.winograd_conv3x3_f4, *shapes) <= 16
+    loss = lambda x, k: jnp.sum(jnp.square(winograd.winograd_conv3x3_f4(x, k)))
+    assert entry_fusions(jax.grad(loss, (0, 1)), *shapes) <= 36
 
 
 def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():
