@@ -89,13 +89,15 @@ def _taps(x: jax.Array, axis: int) -> list[jax.Array]:
     return [lax.index_in_dim(x, i, axis, keepdims=False) for i in range(x.shape[axis])]
 
 
+def _transform_2d(matrix: np.ndarray, x: jax.Array) -> jax.Array:
+    """``M X M^T`` over the first two axes of ``x``: axis 0, then axis 1 (two fused passes)."""
+    return _stack_combine(matrix, _taps(_stack_combine(matrix, _taps(x, 0), 0), 1), 1)
+
+
 def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
     """``G k G^T`` per (Cin, Cout): ``[3, 3, Cin, Cout]`` -> ``[(m + 2)^2, Cin, Cout]``, as unrolled
     sums of the taps, rows then columns (an einsum here costs a transpose of the kernel)."""
-    g = _MATRICES[m][1]
-    rows = _stack_combine(g, _taps(kernel, 0), 0)
-    full = _stack_combine(g, _taps(rows, 1), 1)
-    return full.reshape(-1, *kernel.shape[2:])
+    return _transform_2d(_MATRICES[m][1], kernel).reshape(-1, *kernel.shape[2:])
 
 
 def _input_transform(x: jax.Array, m: int) -> tuple[jax.Array, int, int]:
@@ -144,9 +146,9 @@ def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     b, h, w, _ = x.shape
     v, nh, nw = _input_transform(x, m)
     prod = jnp.einsum("tpc,tcd->tpd", v, kernel_transform(kernel, m)).reshape(a, a, b, nh, nw, -1)
-    rows = _stack_combine(at, _taps(prod, 0), 0)
-    out = [[_combine(at[r], _taps(rows[o], 0)) for r in range(m)] for o in range(m)]
-    return _interleave(out)[:, :h, :w]
+    rows = [_taps(row, 0) for row in _taps(_stack_combine(at, _taps(prod, 0), 0), 0)]
+    # The column pass gives the grid of output-tile taps that _interleave places.
+    return _interleave([[_combine(at[r], row) for r in range(m)] for row in rows])[:, :h, :w]
 
 
 def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int = 2) -> tuple[jax.Array, jax.Array]:
@@ -161,9 +163,8 @@ def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int 
     drows = _stack_combine(at.T, _taps(dyp, 2), 0)  # [a, B, nh, nw, m, Cout]
     dprod = _stack_combine(at.T, _taps(drows, 4), 1).reshape(a * a, b * nh * nw, -1)
     dv = jnp.einsum("tpd,tcd->tpc", dprod, kernel_transform(kernel, m)).reshape(a, a, b, nh, nw, c)
-    dd = _stack_combine(bt.T, _taps(_stack_combine(bt.T, _taps(dv, 0), 0), 1), 1)
-    du = jnp.einsum("tpc,tpd->tcd", v, dprod).reshape(a, a, c, -1)
-    dkernel = _stack_combine(g.T, _taps(_stack_combine(g.T, _taps(du, 0), 0), 1), 1)
+    dd = _transform_2d(bt.T, dv)
+    dkernel = _transform_2d(g.T, jnp.einsum("tpc,tpd->tcd", v, dprod).reshape(a, a, c, -1))
     return _untile([_taps(row, 0) for row in _taps(dd, 0)], m, h, w), dkernel.astype(kernel.dtype)
 
 
