@@ -4,9 +4,11 @@ A stride-1, padding-1 3x3 convolution computed on ``m x m`` output tiles as
 ``A^T [(G k G^T) . (B^T d B)] A``: the channel mixing becomes ``(m + 2)^2`` batched matmuls over
 the tiles, with 2.25x (F(2x2, 3x3)) or 4x (F(4x4, 3x3)) fewer multiplications than the direct
 convolution. Each 2-D transform is two 1-D passes (rows, then columns), each an unrolled sum over
-slices of one array (zero coefficients skipped), stacked into one array, which XLA fuses into one
-kernel per pass. (Summing each of F4's 36 output taps on its own gave one fusion per tap: 6x the
-HLO and a 20-30% slower conv.)
+slices of one array (zero coefficients skipped, the +-x interpolation points' shared sums taken
+once), stacked into one array, which XLA fuses into one kernel per pass; the output tiles are
+placed by one transpose. (Summing each of F4's 36 output taps on its own gave one fusion per tap:
+6x the HLO and a 20-30% slower conv. The HLO's size is also what loading a cached executable
+costs on XLA:CPU.)
 fp32 error against the direct convolution: ~2e-6 (F2) and ~2e-5 (F4) relative to max |y|.
 
 :func:`conv_general_dilated` has the signature of ``jax.lax.conv_general_dilated`` and is what
@@ -68,21 +70,73 @@ def conv_algorithm_scope(name: str):
         set_conv_algorithm(before)
 
 
-def _combine(coefficients, values):
-    """``sum_i c_i v_i`` skipping zeros and multiplying only where |c| != 1."""
-    out = None
+def _scaled(v: jax.Array, c: float) -> jax.Array:
+    return v if c == 1 else (-v if c == -1 else v * np.asarray(c, v.dtype))
+
+
+def _combine(coefficients, values) -> jax.Array:
+    """``sum_i c_i v_i``: zeros skipped, terms of equal ``|c|`` added or subtracted first and then
+    multiplied once (``2 (t3 - t1)``, not ``2 t3 - 2 t1``)."""
+    groups: dict[float, list] = {}  # |c| -> [c of its first term, sum of its terms over that sign]
     for c, v in zip(coefficients, values):
         if c == 0:
             continue
-        term = v if c == 1 else (-v if c == -1 else v * np.asarray(c, v.dtype))
-        out = term if out is None else out + term
+        if abs(c) not in groups:
+            groups[abs(c)] = [c, v]
+        else:
+            first, acc = groups[abs(c)]
+            groups[abs(c)][1] = acc + v if (c > 0) == (first > 0) else acc - v
+    out = None
+    for first, acc in groups.values():
+        if out is None:
+            out = _scaled(acc, first)
+        elif first in (1, -1):
+            out = out + acc if first == 1 else out - acc
+        else:
+            out = out + _scaled(acc, first)
     return out
+
+
+def _signed_pairs(vectors: np.ndarray) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Pairs ``(p, q)`` of rows of ``vectors`` equal up to sign in every entry, with both signs
+    present (the +-x interpolation points), greedily: ``(p, q, same, opposite)`` with the masks of
+    the nonzero entries where ``vectors[q]`` equals ``vectors[p]`` and where it is its negative."""
+    pairs, used = [], set()
+    for p in range(len(vectors)):
+        for q in range(p + 1, len(vectors)):
+            if p in used or q in used:
+                continue
+            nonzero = vectors[p] != 0
+            same, opposite = (vectors[p] == vectors[q]) & nonzero, (vectors[p] == -vectors[q]) & nonzero
+            if np.array_equal(same | opposite, nonzero | (vectors[q] != 0)) and same.any() and opposite.any():
+                pairs.append((p, q, same, opposite))
+                used |= {p, q}
+    return pairs
+
+
+def _transform(matrix: np.ndarray, taps: list[jax.Array]) -> list[jax.Array]:
+    """``[sum_i matrix[p, i] taps[i] for each row p]`` with the shared sums of Winograd matrices:
+    columns ``j, k`` equal up to sign in every row use ``t_j + t_k`` and ``t_j - t_k`` (``A^T``),
+    rows ``p, q`` equal up to sign in every column are ``u + v`` and ``u - v`` (``B^T``, ``G``)."""
+    matrix = np.asarray(matrix, np.float64)
+    column_pairs = _signed_pairs(matrix.T)
+    paired = {i for j, k, _, _ in column_pairs for i in (j, k)}
+    columns = [(matrix[:, i], taps[i]) for i in range(len(taps)) if i not in paired]
+    for j, k, same, opposite in column_pairs:
+        columns += [(np.where(same, matrix[:, j], 0), taps[j] + taps[k]),
+                    (np.where(opposite, matrix[:, j], 0), taps[j] - taps[k])]
+    matrix, taps = np.stack([c for c, _ in columns], 1), [t for _, t in columns]
+    rows = {}
+    for p, q, same, opposite in _signed_pairs(matrix):
+        u, v = _combine(np.where(same, matrix[p], 0), taps), _combine(np.where(opposite, matrix[p], 0), taps)
+        rows[p], rows[q] = u + v, u - v
+    return [rows[p] if p in rows else _combine(matrix[p], taps) for p in range(len(matrix))]
 
 
 def _stack_combine(matrix: np.ndarray, taps: list[jax.Array], axis: int) -> jax.Array:
     """``out.take(p, axis) = sum_i matrix[p, i] taps[i]``: one 1-D transform, stacked on ``axis``.
     Fed by slices of one array, each such transform is one XLA fusion."""
-    return jnp.stack([_combine(matrix[p], taps) for p in range(matrix.shape[0])], axis)
+    return jnp.stack(_transform(matrix, taps), axis)
 
 
 def _taps(x: jax.Array, axis: int) -> list[jax.Array]:
@@ -146,9 +200,8 @@ def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     b, h, w, _ = x.shape
     v, nh, nw = _input_transform(x, m)
     prod = jnp.einsum("tpc,tcd->tpd", v, kernel_transform(kernel, m)).reshape(a, a, b, nh, nw, -1)
-    rows = [_taps(row, 0) for row in _taps(_stack_combine(at, _taps(prod, 0), 0), 0)]
-    # The column pass gives the grid of output-tile taps that _interleave places.
-    return _interleave([[_combine(at[r], row) for r in range(m)] for row in rows])[:, :h, :w]
+    tiles = _transform_2d(at, prod)  # [m, m, B, nh, nw, Cout]: output pixel (m P + i, m Q + j) at [i, j, :, P, Q]
+    return tiles.transpose(2, 3, 0, 4, 1, 5).reshape(b, m * nh, m * nw, -1)[:, :h, :w]
 
 
 def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int = 2) -> tuple[jax.Array, jax.Array]:

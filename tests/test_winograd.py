@@ -24,11 +24,18 @@ wconv = jax.jit(winograd.winograd_conv3x3, static_argnums=2)
 wconv_f4 = jax.jit(winograd.winograd_conv3x3_f4)
 
 
-def entry_fusions(fn, *shapes) -> int:
-    """Fusions in the entry computation of ``fn`` compiled for float32 ``shapes``."""
-    args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
-    hlo = jax.jit(fn).lower(*args).compile().as_text()
+def compiled_hlo(fn, *shapes) -> str:
+    """The optimised HLO text of ``fn`` compiled for float32 ``shapes``."""
+    return jax.jit(fn).lower(*[jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]).compile().as_text()
+
+
+def entry_fusions(hlo: str) -> int:
     return hlo[hlo.index("\nENTRY"):].count(" fusion(")
+
+
+def instructions(hlo: str) -> int:
+    """Instructions in all computations (what XLA:CPU rebuilds when it loads a cached executable)."""
+    return sum(" = " in line for line in hlo.splitlines()[1:])
 
 
 @pytest.mark.parametrize("m,bound", [(2, 5e-6), (4, 5e-5)])
@@ -118,12 +125,17 @@ def test_written_out_vjp_equals_autodiff(m):
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's fusion decisions")
 def test_each_transform_pass_is_one_fusion_on_cpu():
     """An F4 conv compiles to a handful of fusions (two per transform, the tile slices inside the
-    first pass): one fusion per output tap, as an unrolled sum per tap gave (91 forward, 142 with
-    the backward), made the HLO 6x larger and the conv 20-30% slower on XLA:CPU."""
+    first pass) and a small HLO. One fusion per output tap, as an unrolled sum per tap gave (91
+    forward, 142 with the backward), made the HLO 6x larger and the conv 20-30% slower on XLA:CPU;
+    the HLO's size is what loading the executable from the persistent cache costs (the code of
+    a0e7799, before the shared sums and the transposed output: 11 / 23 fusions, 439 / 745
+    instructions)."""
     shapes = ((1, 64, 64, 64), (3, 3, 64, 64))
-    assert entry_fusions(winograd.winograd_conv3x3_f4, *shapes) <= 16
+    forward = compiled_hlo(winograd.winograd_conv3x3_f4, *shapes)
+    assert entry_fusions(forward) <= 9 and instructions(forward) <= 300
     loss = lambda x, k: jnp.sum(jnp.square(winograd.winograd_conv3x3_f4(x, k)))
-    assert entry_fusions(jax.grad(loss, (0, 1)), *shapes) <= 36
+    both = compiled_hlo(jax.grad(loss, (0, 1)), *shapes)
+    assert entry_fusions(both) <= 21 and instructions(both) <= 600
 
 
 def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():
