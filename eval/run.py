@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ssd_jax import host_malloc
+from ssd_jax import cpu_process
 from ssd_jax.metrics import mae_rmse
 
 from .layout import EvalSet, LayoutError
@@ -180,5 +180,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_malloc.reexec_with_kept_heap()
+    cpu_process.reexec_with_cpu_settings()
     sys.exit(main())

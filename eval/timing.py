@@ -17,8 +17,9 @@ the compiled function; achieved FLOP/s = FLOPs / median latency, next to a measu
 Peak memory: device allocator peaks on GPU; on CPU the resident-set growth of the worker during
 the call. ``--train`` times one optimizer step (forward + backward + AdamW update, accumulation 1)
 the same way. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the
-kept-heap malloc settings (``ssd_jax.host_malloc``), which both workers inherit;
-``SSD_JAX_DEFAULT_MALLOC=1`` times glibc's defaults instead.
+kept-heap malloc settings (``ssd_jax.host_malloc``) and the YNNPACK fusion flags
+(``ssd_jax.xla_cpu_flags``), which both workers inherit; ``SSD_JAX_DEFAULT_MALLOC=1`` and
+``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ssd_jax import host_malloc
+from ssd_jax import cpu_process, host_malloc, xla_cpu_flags
 
 from . import timing_workers
 from .timing_runners import model_configs
@@ -91,11 +92,12 @@ def compile_probe(h: int, w: int, unet: str) -> dict:
     return {"setup_s": t0 - t_start, "trace_lower_s": t1 - t0, "compile_s": t2 - t1}
 
 
-def second_process(h: int, w: int, unet: str, conv: str) -> dict:
-    """Two fresh processes sharing one empty persistent cache: the second should not recompile."""
+def second_process(h: int, w: int, unet: str, conv: str, worker_env: dict) -> dict:
+    """Two fresh processes sharing one empty persistent cache: the second should not recompile.
+    ``worker_env`` (``--worker-env``) is set in both, as in the benchmark's workers."""
     runs = []
     with tempfile.TemporaryDirectory() as cache:
-        env = dict(os.environ, SSD_JAX_COMPILE_CACHE=cache)
+        env = dict(os.environ, **worker_env, SSD_JAX_COMPILE_CACHE=cache)
         for _ in range(2):
             t0 = time.perf_counter()
             r = subprocess.run([sys.executable, "-m", "eval.timing", "--compile-probe", f"{w}x{h}", "--unet", unet,
@@ -203,7 +205,8 @@ def main(argv=None) -> int:
                     help="run JAX and torch in this one process instead of a worker process each")
     ap.add_argument("--worker-env", action="append", default=[], metavar="KEY=VALUE",
                     help="an environment variable for both worker processes from their start (repeatable), "
-                         "e.g. GLIBC_TUNABLES=... (replacing the kept-heap value they inherit on CPU)")
+                         "e.g. GLIBC_TUNABLES=... or XLA_FLAGS=... (replacing the value they inherit on CPU); "
+                         "also for --second-process's two processes")
     ap.add_argument("--no-forward", action="store_true", help="skip the forward benchmark")
     ap.add_argument("--train", action="store_true", help="also time one optimizer step")
     ap.add_argument("--train-size", default="256x256")
@@ -245,7 +248,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                "cpu_count": os.cpu_count(), "processes": "one" if args.one_process else "a JAX and a torch worker",
                "worker_env": env}
-    env_keys = sorted({*env, "GLIBC_TUNABLES", host_malloc.OPT_OUT})
+    env_keys = sorted({*env, "GLIBC_TUNABLES", host_malloc.OPT_OUT, "XLA_FLAGS", xla_cpu_flags.OPT_OUT})
     machine.update(jax_worker.request("configure_jax", args.conv, env_keys))
     gpu = machine["jax_backend"] == "gpu"
     cpu_mode = not gpu
@@ -305,7 +308,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 
     if args.second_process:
         h, w = sizes[0]
-        res = second_process(h, w, args.unet, args.conv)
+        res = second_process(h, w, args.unet, args.conv, env)
         report["second_process"] = res
         print(f"\ncompile, fresh cache vs second process ({res['size']}): {res['first']['compile_s']:.1f} s -> "
               f"{res['second']['compile_s']:.2f} s (ratio {res['compile_ratio']:.3f}); trace+compile ratio "
@@ -315,5 +318,5 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 
 
 if __name__ == "__main__":
-    host_malloc.reexec_with_kept_heap()
+    cpu_process.reexec_with_cpu_settings()
     sys.exit(main())

@@ -4,7 +4,7 @@ By default glibc serves each large block with a fresh ``mmap`` and unmaps it on 
 every XLA:CPU call faults its buffers in again: ~4.8M page faults per 640x480 forward, which
 cost JAX up to 1.6x its time on a loaded CPU. ``GLIBC_TUNABLES`` is read only when a process
 starts (``mallopt`` later does not help), so the command-line entry points re-run themselves
-once with it set, through ``reexec_with_kept_heap``. The cost: the process keeps its peak
+once with it set, through ``cpu_process.reexec_with_cpu_settings``. The cost: the process keeps its peak
 resident memory until it exits.
 """
 
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import importlib.metadata
 import os
-import sys
 
 TUNABLES = ("glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0"
             ":glibc.malloc.trim_threshold=1099511627776")
@@ -58,16 +57,3 @@ def kept_heap_environment(environ: dict, glibc: tuple[int, int] | None, on_cpu: 
         return None
     return {**environ, "GLIBC_TUNABLES": TUNABLES + (HUGETLB if glibc >= (2, 35) else "")}
 
-
-def reexec_with_kept_heap() -> None:
-    """At a command-line entry point's start (``if __name__ == "__main__"``, never in a library
-    call): re-run this same command line with the kept heap, or return where nothing should change.
-    Flushes stdout/stderr first; open files, the working directory and the arguments carry over."""
-    env = kept_heap_environment(dict(os.environ), glibc_version(), jax_runs_on_cpu(os.environ))
-    if env is None:
-        return
-    print(f"ssd-jax: re-running with GLIBC_TUNABLES={env['GLIBC_TUNABLES']} (keeps XLA:CPU's freed "
-          f"memory: fewer page faults, peak memory held until exit; {OPT_OUT}=1 opts out)", file=sys.stderr)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import host_malloc
+from . import cpu_process
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -87,5 +87,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_malloc.reexec_with_kept_heap()
+    cpu_process.reexec_with_cpu_settings()
     sys.exit(main())

@@ -1,5 +1,6 @@
-"""The kept-heap re-run of the command-line entry points: when it applies, and that it removes
-XLA:CPU's per-call page faults."""
+"""The command-line entry points' CPU re-run: when the kept heap and the YNNPACK flags apply, that
+the kept heap removes XLA:CPU's per-call page faults and that the flags leave YNNPACK no dot or
+reduce."""
 
 import json
 import os
@@ -10,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ssd_jax import host_malloc
+from ssd_jax import cpu_process, host_malloc, xla_cpu_flags
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,19 +51,22 @@ def test_jax_platform_guess(monkeypatch):
 # mmap threshold (32 MB): by default every call maps and faults it in again.
 PROBE = textwrap.dedent("""
     import json, os, resource, sys
-    from ssd_jax import host_malloc
+    from ssd_jax import cpu_process
     print(json.dumps({"pid": os.getpid(), "tunables": os.environ.get("GLIBC_TUNABLES")}), flush=True)
-    host_malloc.reexec_with_kept_heap()
+    cpu_process.reexec_with_cpu_settings()
     import jax, jax.numpy as jnp
     f = jax.jit(lambda y, w: jnp.sum((y.T + 1.0) @ w))
     y, w = jnp.ones((4096, 4096)), jnp.ones((4096, 2))
-    temp = f.lower(y, w).compile().memory_analysis().temp_size_in_bytes
+    compiled = f.lower(y, w).compile()
+    temp = compiled.memory_analysis().temp_size_in_bytes
+    ynn_fusions = compiled.as_text().count("__ynn_fusion")
     faults = []
     for _ in range(4):
         r0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         jax.block_until_ready(f(y, w))
         faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - r0)
     print(json.dumps({"pid": os.getpid(), "argv": sys.argv[1:], "tunables": os.environ.get("GLIBC_TUNABLES"),
+                      "xla_flags": os.environ.get("XLA_FLAGS"), "ynn_fusions": ynn_fusions,
                       "temp_pages": temp // 4096, "faults": faults}))
 """)
 
@@ -70,7 +74,8 @@ PROBE = textwrap.dedent("""
 def _probe(tmp_path, **env):
     script = tmp_path / "probe.py"
     script.write_text(PROBE)
-    environ = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", host_malloc.OPT_OUT)}
+    environ = {k: v for k, v in os.environ.items()
+               if k not in ("GLIBC_TUNABLES", host_malloc.OPT_OUT, "XLA_FLAGS", xla_cpu_flags.OPT_OUT)}
     environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **env)
     run = subprocess.run([sys.executable, str(script), "--an", "argument"], env=environ, capture_output=True,
                          text=True, timeout=300, check=False)
@@ -88,8 +93,37 @@ def test_reexec_keeps_the_heap_and_stops_the_page_faults(tmp_path):
     assert "re-running with GLIBC_TUNABLES=" in stderr and host_malloc.OPT_OUT in stderr
     assert kept["tunables"].startswith(host_malloc.TUNABLES) and kept["argv"] == ["--an", "argument"]
     assert kept["temp_pages"] >= 16384  # the 64 MB temporary
-    (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})
-    assert default["tunables"] is None and "re-running" not in stderr
+    (_, _, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})  # re-run for XLA_FLAGS only
+    assert default["tunables"] is None and "re-running with GLIBC_TUNABLES" not in stderr
     # glibc's default faults the temporary in on every call; the kept heap reuses it.
     assert min(default["faults"][1:]) > default["temp_pages"] // 2
     assert max(kept["faults"][1:]) < kept["temp_pages"] // 20
+
+
+def test_ynn_flags_environment_applies_only_where_it_should():
+    base = {"PATH": "/bin"}
+    assert xla_cpu_flags.ynn_flags_environment(base, on_cpu=True) == {**base, "XLA_FLAGS": xla_cpu_flags.SETTING}
+    mine = {**base, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    assert xla_cpu_flags.ynn_flags_environment(mine, True)["XLA_FLAGS"] == (
+        "--xla_force_host_platform_device_count=2 " + xla_cpu_flags.SETTING)
+    assert xla_cpu_flags.ynn_flags_environment(base, on_cpu=False) is None
+    chosen = {**base, "XLA_FLAGS": f"{xla_cpu_flags.YNN_FUSION_FLAG}=+reduce"}  # the user's own choice stays
+    assert xla_cpu_flags.ynn_flags_environment(chosen, True) is None
+    assert xla_cpu_flags.ynn_flags_environment({**base, xla_cpu_flags.OPT_OUT: "1"}, True) is None
+    assert xla_cpu_flags.ynn_flags_environment({**base, xla_cpu_flags.OPT_OUT: "0"}, True) is not None
+
+
+def test_cpu_environment_adds_each_missing_setting_once():
+    env, added = cpu_process.cpu_environment({"JAX_PLATFORMS": "cpu"})
+    assert any(line.startswith("XLA_FLAGS+=") for line in added)
+    assert cpu_process.cpu_environment(env) == (env, [])  # a re-run adds nothing: no second exec
+    assert cpu_process.cpu_environment({"JAX_PLATFORMS": "cuda"}) == ({"JAX_PLATFORMS": "cuda"}, [])
+
+
+def test_the_ynn_flags_leave_ynnpack_no_dot_or_reduce(tmp_path):
+    (_, _, kept), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})
+    assert "re-running with XLA_FLAGS+=" in stderr and xla_cpu_flags.SETTING in kept["xla_flags"]
+    assert kept["ynn_fusions"] == 0
+    (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1", xla_cpu_flags.OPT_OUT: "1"})
+    assert "re-running" not in stderr and default["xla_flags"] is None
+    assert default["ynn_fusions"] >= 1  # XLA's default hands YNNPACK the dot and the sum

@@ -25,7 +25,7 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from ssd_jax import compile_cache, host_malloc
+from ssd_jax import compile_cache, cpu_process
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
 from ssd_jax.conditional_decoder import conditional_decoder_from_vae
 from ssd_jax.configs import config_from_dict
@@ -365,5 +365,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    host_malloc.reexec_with_kept_heap()
+    cpu_process.reexec_with_cpu_settings()
     sys.exit(main())

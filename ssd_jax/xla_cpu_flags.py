@@ -1,0 +1,38 @@
+"""XLA:CPU flags for this model: which fusions XLA hands to YNNPACK.
+
+By default (jax 0.10) XLA:CPU gives YNNPACK each dot, each reduce and some convolutions. Two
+things measured on this model (2-core x86 CPU, fp32, 256x256 forward):
+
+- **Loading an executable from the persistent cache.** XLA:CPU finds each YNNPACK fusion's HLO
+  instruction by scanning every instruction of the module, so the load grows with (YNNPACK
+  fusions) x (instructions): ~450 of them here (~400 GroupNorm sums, 49 convolutions, plus 338
+  dots under the default) in a module of ~50K instructions. Without the dots and the sums, a second
+  process loads the forward in 0.094 of the first compile's time (0.136 with the sums in YNNPACK,
+  0.17 under the default).
+- **Dots.** XLA's own dot (Eigen) ran the forward ~5% faster than YNNPACK's. GroupNorm's sums run
+  ~9% slower in XLA's own loops than in YNNPACK (13.0 vs 12.0 s per forward): ``-individual_dot``
+  alone is the faster setting for a long-running process, this default the one that starts fast.
+
+``XLA_FLAGS`` is read once, when JAX starts its CPU backend, so the command-line entry points set
+it before they start (``cpu_process.reexec_with_cpu_settings``); in your own script, export it
+before Python starts.
+"""
+
+from __future__ import annotations
+
+YNN_FUSION_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
+YNN_FUSION_TYPES = "-reduce,-individual_dot"  # remove these from XLA's default list
+SETTING = f"{YNN_FUSION_FLAG}={YNN_FUSION_TYPES}"
+OPT_OUT = "SSD_JAX_DEFAULT_XLA_FLAGS"  # set to 1 to keep XLA's defaults
+
+
+def ynn_flags_environment(environ: dict, on_cpu: bool) -> dict | None:
+    """``environ`` with ``SETTING`` appended to ``XLA_FLAGS``, or ``None`` where nothing should
+    change: not on CPU, ``XLA_FLAGS`` already names the flag (the user's choice, or this module's
+    after a re-run) or ``SSD_JAX_DEFAULT_XLA_FLAGS`` set to 1."""
+    flags = environ.get("XLA_FLAGS", "")
+    if not on_cpu or environ.get(OPT_OUT, "0") not in ("", "0"):
+        return None
+    if any(f.split("=", 1)[0] == YNN_FUSION_FLAG for f in flags.split()):
+        return None
+    return {**environ, "XLA_FLAGS": f"{flags} {SETTING}".strip()}
