@@ -4,8 +4,8 @@ By default glibc serves each large block with a fresh ``mmap`` and unmaps it on 
 every XLA:CPU call faults its buffers in again: ~4.8M page faults per 640x480 forward, which
 cost JAX up to 1.6x its time on a loaded CPU. ``GLIBC_TUNABLES`` is read only when a process
 starts (``mallopt`` later does not help), so the command-line entry points re-run themselves
-once with it set, through ``cpu_process.reexec_with_cpu_settings``. The cost: the process keeps its peak
-resident memory until it exits.
+once with it set, through ``cpu_process.reexec_with_cpu_settings``. The cost: the process keeps
+its peak resident memory until it exits.
 """
 
 from __future__ import annotations

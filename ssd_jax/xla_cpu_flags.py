@@ -1,17 +1,17 @@
 """XLA:CPU flags for this model: which fusions XLA hands to YNNPACK.
 
-By default (jax 0.10) XLA:CPU gives YNNPACK each dot, each reduce and some convolutions. Two
-things measured on this model (2-core x86 CPU, fp32, 256x256 forward):
+By default (jax 0.10) XLA:CPU gives YNNPACK each dot, each reduce and some convolutions.
+Measured on this model (2-core x86 CPU, fp32, 256x256 forward):
 
 - **Loading an executable from the persistent cache.** XLA:CPU finds each YNNPACK fusion's HLO
   instruction by scanning every instruction of the module, so the load grows with (YNNPACK
-  fusions) x (instructions): ~450 of them here (~400 GroupNorm sums, 49 convolutions, plus 338
-  dots under the default) in a module of ~50K instructions. Without the dots and the sums, a second
-  process loads the forward in 0.094 of the first compile's time (0.136 with the sums in YNNPACK,
-  0.17 under the default).
-- **Dots.** XLA's own dot (Eigen) ran the forward ~5% faster than YNNPACK's. GroupNorm's sums run
-  ~9% slower in XLA's own loops than in YNNPACK (13.0 vs 12.0 s per forward): ``-individual_dot``
-  alone is the faster setting for a long-running process, this default the one that starts fast.
+  fusions) x (instructions). Under the default this model had ~820 YNNPACK fusions (338 dots,
+  ~400 GroupNorm sums, 49 convolutions); a second process then loaded the forward in 0.165 of the
+  first compile's time, 0.136 without the dots in YNNPACK, 0.093 without the dots and the sums.
+- **Speed.** XLA's own dot (Eigen) ran the forward ~5% faster than YNNPACK's; GroupNorm's sums
+  ran ~9% slower in XLA's own loops than in YNNPACK (13.0 vs 12.0 s per forward, both without
+  YNNPACK's dots). So ``-individual_dot`` alone is the faster setting for a long-running process,
+  and this default (no dots, no sums) the one that starts fast.
 
 ``XLA_FLAGS`` is read once, when JAX starts its CPU backend, so the command-line entry points set
 it before they start (``cpu_process.reexec_with_cpu_settings``); in your own script, export it
