@@ -117,6 +117,8 @@ def test_cpu_environment_adds_each_missing_setting_once():
     env, added = cpu_process.cpu_environment({"JAX_PLATFORMS": "cpu"})
     assert any(line.startswith("XLA_FLAGS+=") for line in added)
     assert cpu_process.cpu_environment(env) == (env, [])  # a re-run adds nothing: no second exec
+    heap_only, added = cpu_process.cpu_environment({"JAX_PLATFORMS": "cpu"}, xla_flags=False)  # train.run
+    assert "XLA_FLAGS" not in heap_only and not any(line.startswith("XLA_FLAGS") for line in added)
     assert cpu_process.cpu_environment({"JAX_PLATFORMS": "cuda"}) == ({"JAX_PLATFORMS": "cuda"}, [])
 
 

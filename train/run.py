@@ -365,5 +365,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings()
+    cpu_process.reexec_with_cpu_settings(xla_flags=False)  # the kept heap only: see cpu_process
     sys.exit(main())
