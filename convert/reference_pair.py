@@ -22,9 +22,9 @@ from .torch_pipeline import TorchSSD
 from .weights import torch_to_flax
 
 
-def reference_pair(vae_config: Mapping, unet_config: Mapping, seed: int = 0) -> tuple[TorchSSD, dict, SSDConfig]:
-    """``(torch model in eval mode, Flax params (numpy), SSDConfig)`` holding the same weights; D_C has
-    random (non-zero) fusion weights so the condition path does real work."""
+def reference_torch(vae_config: Mapping, unet_config: Mapping, seed: int = 0) -> tuple[TorchSSD, SSDConfig]:
+    """The torch side of ``reference_pair`` alone (the same weights for the same ``seed``; no Flax
+    copy in memory): ``(torch model in eval mode, SSDConfig)``."""
     vae_t = build_diffusers_model(dict(vae_config), seed)
     unet_t = build_diffusers_model(dict(unet_config), seed + 1)
     torch.manual_seed(seed + 2)
@@ -33,14 +33,25 @@ def reference_pair(vae_config: Mapping, unet_config: Mapping, seed: int = 0) -> 
     with torch.no_grad():
         for f in dc_t.fusion:
             f.weight.normal_(0, 0.05)
-    vae_cfg, unet_cfg = config_from_dict(dict(vae_config)), config_from_dict(dict(unet_config))
-    config = SSDConfig(vae_cfg, unet_cfg)
+    config = SSDConfig(config_from_dict(dict(vae_config)), config_from_dict(dict(unet_config)))
     emb = np.random.default_rng(seed).standard_normal((77, config.text_embedding_dim)).astype(np.float32)
-    vae_p = torch_to_flax(state_dict_numpy(vae_t), param_shapes(vae_cfg), what="VAE")
-    unet_p = torch_to_flax(state_dict_numpy(unet_t), param_shapes(unet_cfg), what="UNet")
-    gc.collect()
-    dc_p = torch_to_flax(state_dict_numpy(dc_t), conditional_decoder_shapes(vae_cfg), what="conditional decoder")
-    params = {"vae_encoder": {"encoder": vae_p["encoder"], "quant_conv": vae_p["quant_conv"]}, "unet": unet_p,
-              "conditional_decoder": dc_p, "text_embedding": emb}
     ref = TorchSSD(vae_t, unet_t, dc_t, torch.from_numpy(emb), config.scheduler.alpha_bar(config.timestep)).eval()
-    return ref, params, config
+    return ref, config
+
+
+def flax_params_of(ref: TorchSSD, config: SSDConfig) -> dict:
+    """The Flax params (numpy) holding ``ref``'s weights."""
+    vae_p = torch_to_flax(state_dict_numpy(ref.vae), param_shapes(config.vae), what="VAE")
+    unet_p = torch_to_flax(state_dict_numpy(ref.unet), param_shapes(config.unet), what="UNet")
+    gc.collect()
+    dc_p = torch_to_flax(state_dict_numpy(ref.decoder), conditional_decoder_shapes(config.vae), what="conditional decoder")
+    emb = ref.text_embedding[0].detach().cpu().numpy().copy()
+    return {"vae_encoder": {"encoder": vae_p["encoder"], "quant_conv": vae_p["quant_conv"]}, "unet": unet_p,
+            "conditional_decoder": dc_p, "text_embedding": emb}
+
+
+def reference_pair(vae_config: Mapping, unet_config: Mapping, seed: int = 0) -> tuple[TorchSSD, dict, SSDConfig]:
+    """``(torch model in eval mode, Flax params (numpy), SSDConfig)`` holding the same weights; D_C has
+    random (non-zero) fusion weights so the condition path does real work."""
+    ref, config = reference_torch(vae_config, unet_config, seed)
+    return ref, flax_params_of(ref, config), config

@@ -153,16 +153,66 @@ def _collect(setting: str, batch: int, runners: list, info: dict | None) -> list
     return rows
 
 
+def worker_envs(env: dict) -> tuple[dict, dict]:
+    """The start-up environments added to the JAX and the torch worker: ``env`` and, on one GPU
+    shared by two processes, no JAX preallocation (75% of its memory up front); the torch worker
+    uses JAX only for parameter shapes, on the CPU."""
+    jax_env = {"XLA_PYTHON_CLIENT_PREALLOCATE": os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "false"), **env}
+    return jax_env, {"JAX_PLATFORMS": "cpu", **env}
+
+
 def open_workers(one_process: bool, env: dict):
     """(JAX worker, torch worker): two spawned processes with ``env`` added to both environments,
     or one ``LocalWorker`` for both."""
     if one_process:
         local = timing_workers.LocalWorker()
         return local, local
-    # Two processes on one GPU: JAX must not take 75% of its memory up front. The torch worker uses
-    # JAX only for parameter shapes, on the CPU.
-    jax_env = {"XLA_PYTHON_CLIENT_PREALLOCATE": os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "false"), **env}
-    return timing_workers.Worker("jax", jax_env), timing_workers.Worker("torch", {"JAX_PLATFORMS": "cpu", **env})
+    jax_env, torch_env = worker_envs(env)
+    return timing_workers.Worker("jax", jax_env), timing_workers.Worker("torch", torch_env)
+
+
+def train_in_turns(args, env: dict, env_keys: list, unet: str, dtype: str, size: tuple[int, int], layout: str | None,
+                   torch_threads: int | None, cuda: bool, cpu: bool, repeats: int) -> tuple[list, dict]:
+    """``--train-alone``: JAX, torch, JAX, ... each call of the train step in a fresh process of its
+    own, one process at a time, so that only one framework's model, gradients and optimizer state
+    are in memory (the full architecture on a 24 GB machine). Each process loads the same weights
+    (saved once by a torch builder), runs ``args.warmup`` untimed steps and records one; JAX's first
+    process compiles, the later ones load the executable from the persistent cache.
+    ``layout``: torch's memory format (None: JAX alone). Returns ``(runners [JAX, torch], JAX
+    compile info + the cached compile times)``."""
+    h, w = size
+    jax_env, torch_env = worker_envs(env)
+    runners: dict[str, timing_workers.RemoteRunner] = {}
+    info: dict = {}
+    with tempfile.TemporaryDirectory(prefix="ssd-jax-timing-") as folder:
+        builder = timing_workers.Worker("torch", torch_env)
+        try:
+            config = builder.request("build_torch", unet, 0, folder, False)
+        finally:
+            builder.close()
+        for _ in range(repeats):
+            for framework in ("jax", "torch") if layout else ("jax",):
+                worker = timing_workers.Worker(framework, jax_env if framework == "jax" else torch_env)
+                try:
+                    if framework == "jax":
+                        worker.request("configure_jax", args.conv, env_keys)
+                        worker.request("load_jax", folder, config)
+                        name, built = worker.request("jax_train", dtype, args.remat, args.train_batch, h, w, False)
+                        if info:
+                            info["cached_compile_s"].append(built["compile_s"])
+                        else:
+                            info = {**built, "cached_compile_s": []}
+                    else:
+                        worker.request("configure_torch", torch_threads, env_keys)
+                        worker.request("torch_reference", unet, 0, cuda)
+                        name, _ = worker.request("torch_train", dtype, args.remat, args.train_batch, h, w, layout)
+                    runner = runners.setdefault(framework, timing_workers.RemoteRunner(name, None))
+                    runner.worker = worker
+                    for call in range(args.warmup + 1):
+                        runner.once(cpu, record=call == args.warmup)
+                finally:
+                    worker.close()
+    return list(runners.values()), info
 
 
 def _env_pairs(items: list[str]) -> dict:
@@ -214,6 +264,10 @@ def main(argv=None) -> int:
     ap.add_argument("--train-unet", choices=["full", "half", "tiny"],
                     help="default: half on CPU (two full optimizer states do not fit in 24 GB), full on GPU")
     ap.add_argument("--remat", action="store_true", help="train step with rematerialisation (both frameworks)")
+    ap.add_argument("--train-alone", action="store_true",
+                    help="train step: each timed step in a fresh process of its own, one framework at a time "
+                         "(JAX, torch, JAX, ...), so that only one model with its optimizer state is in memory "
+                         "(the full architecture on a 24 GB CPU machine: --train-unet full --train-size 128x128)")
     ap.add_argument("--second-process", action="store_true", help="compile time in a fresh process, cold vs cached")
     ap.add_argument("--compile-probe", metavar="WxH", help=argparse.SUPPRESS)
     ap.add_argument("--conv", choices=["auto", "direct", "winograd2", "winograd4"], default="auto",
@@ -233,6 +287,9 @@ def main(argv=None) -> int:
     if env and args.one_process:
         raise SystemExit("error: --worker-env needs the worker processes (drop --one-process; set the "
                          "variables before starting Python instead)")
+    if args.train_alone and (args.one_process or not args.train):
+        raise SystemExit("error: --train-alone times the train step in processes of its own: it needs --train "
+                         "and no --one-process")
     jax_worker, torch_worker = open_workers(args.one_process, env)
     try:
         benchmark(args, jax_worker, torch_worker, env)
@@ -252,7 +309,8 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     machine.update(jax_worker.request("configure_jax", args.conv, env_keys))
     gpu = machine["jax_backend"] == "gpu"
     cpu_mode = not gpu
-    machine.update(torch_worker.request("configure_torch", None if gpu else os.cpu_count() or 1, env_keys))
+    torch_threads = None if gpu else os.cpu_count() or 1
+    machine.update(torch_worker.request("configure_torch", torch_threads, env_keys))
     cuda = gpu and not args.no_torch
     sizes = _sizes(args.sizes or ("640x480,1216x352,768x480,256x256" if gpu else "256x256,640x480"))
     dtypes = (args.dtypes or ("float32,bfloat16" if gpu else "float32")).split(",")
@@ -290,21 +348,33 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     if args.train:
         (train_h, train_w), = _sizes(args.train_size)
         unet = args.train_unet or ("full" if gpu else "half")
-        load_models(jax_worker, torch_worker, unet, cuda)
+        if args.train_alone:
+            for worker in workers:  # what they freed stays in their heap (the kept-heap malloc): they exit
+                worker.close()
+        else:
+            load_models(jax_worker, torch_worker, unet, cuda)
         b = args.train_batch
         fwd_layout = None  # torch's faster forward layout at this size, when measured
         for row in report["forward"]:
             if row["runner"].startswith("jax") and row.get("torch_best") and row["setting"].startswith(f"{train_w}x{train_h} "):
                 fwd_layout = row["torch_best"].split()[-1]
         for dtype in dtypes:
-            setting = f"train {train_w}x{train_h} {dtype} b{b} unet={unet}{' remat' if args.remat else ''}"
-            jr, info = remote(jax_worker, jax_worker.request("jax_train", dtype, args.remat, b, train_h, train_w))
-            runners = [jr] + [remote(torch_worker, torch_worker.request("torch_train", dtype, args.remat, b, train_h, train_w, lay))[0]
-                              for lay in ([fwd_layout] if fwd_layout else layouts[:1])]
-            rows = run(setting, b, runners, info)
+            setting = (f"train {train_w}x{train_h} {dtype} b{b} unet={unet}{' remat' if args.remat else ''}"
+                       f"{' alone' if args.train_alone else ''}")
+            if args.train_alone:
+                runners, info = train_in_turns(args, env, env_keys, unet, dtype, (train_h, train_w),
+                                               fwd_layout or (layouts[:1] or [None])[0], torch_threads, cuda,
+                                               cpu_mode, repeats)
+                rows = _collect(setting, b, runners, info)
+            else:
+                jr, info = remote(jax_worker, jax_worker.request("jax_train", dtype, args.remat, b, train_h, train_w))
+                runners = [jr] + [remote(torch_worker, torch_worker.request("torch_train", dtype, args.remat, b, train_h, train_w, lay))[0]
+                                  for lay in ([fwd_layout] if fwd_layout else layouts[:1])]
+                rows = run(setting, b, runners, info)
             report["train"] += rows
             args.json.write_text(json.dumps(report, indent=2))
-            print_table(rows, f"{setting} (JAX compile {info['compile_s']:.1f} s)")
+            cached = "".join(f", {t:.1f} s cached" for t in info.get("cached_compile_s", []))
+            print_table(rows, f"{setting} (JAX compile {info['compile_s']:.1f} s{cached})")
 
     if args.second_process:
         h, w = sizes[0]

@@ -69,8 +69,8 @@ class Runner:
     def once(self, cpu: bool, record: bool = True) -> tuple[float, int | None, dict]:
         """One call: ``(seconds, memory bytes or None, process counters)``, the counters being this
         process's user and system CPU seconds, minor page faults and (CPU) peak resident set during
-        the call; also appended to ``times`` / ``memory`` / ``counters`` when ``record``. ``memory``
-        is the device allocator's peak on GPU, the resident set's growth during the call on CPU
+        the call, and its process id; also appended to ``times`` / ``memory`` / ``counters`` when
+        ``record``. ``memory`` is the device allocator's peak on GPU, the resident set's growth during the call on CPU
         (near 0 where freed memory stays in the process, e.g. under glibc malloc tunables)."""
         if self.setup:
             self.setup()
@@ -87,7 +87,7 @@ class Runner:
             mem, peak_rss = self.device_peak() if self.device_peak else None, None
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         counters = {"user_s": r1.ru_utime - r0.ru_utime, "system_s": r1.ru_stime - r0.ru_stime,
-                    "minor_faults": r1.ru_minflt - r0.ru_minflt, "peak_rss_bytes": peak_rss}
+                    "minor_faults": r1.ru_minflt - r0.ru_minflt, "peak_rss_bytes": peak_rss, "pid": os.getpid()}
         if record:
             self.record(dt, mem, counters)
         return dt, mem, counters
@@ -101,7 +101,7 @@ class Runner:
         t = self.times
         mem = [m for m in self.memory if m is not None]
         return {"median_s": statistics.median(t), "min_s": min(t), "max_s": max(t), "n": len(t),
-                "times_s": list(t), **{k: [c[k] for c in self.counters] for k in ("user_s", "system_s", "minor_faults", "peak_rss_bytes")},
+                "times_s": list(t), **{k: [c[k] for c in self.counters] for k in ("user_s", "system_s", "minor_faults", "peak_rss_bytes", "pid")},
                 "peak_memory_bytes": max(mem) if mem else None}
 
 
@@ -241,7 +241,9 @@ def train_batch(b: int, h: int, w: int, seed: int = 0) -> dict:
             "valid": valid, "sparse": valid & (rng.uniform(size=(b, h, w)) < 0.02)}
 
 
-def jax_train(params, config, dtype: str, remat: bool, batch: dict) -> tuple[Runner, dict]:
+def jax_train(params, config, dtype: str, remat: bool, batch: dict, keep_params: bool = True) -> tuple[Runner, dict]:
+    """The runner of one optimizer step. The step donates its trainable params: ``keep_params``
+    copies them first (the caller's ``params`` stay usable, e.g. for a forward runner)."""
     import jax.numpy as jnp
 
     from ssd_jax.optim import make_optimizer
@@ -251,7 +253,8 @@ def jax_train(params, config, dtype: str, remat: bool, batch: dict) -> tuple[Run
     model = SSDModel(config, dtype, remat)
     tx = make_optimizer(PAPER_OPTIM)
     trainable, frozen = split_params(params)
-    trainable = jax.tree_util.tree_map(jnp.copy, trainable)  # donated below: keep the forward's params intact
+    if keep_params:
+        trainable = jax.tree_util.tree_map(jnp.copy, trainable)
     state = {"trainable": trainable, "opt": tx.init(trainable)}
     jb = {k: jnp.asarray(v) for k, v in batch.items()}
     step = make_train_step(model, tx)

@@ -92,6 +92,14 @@ def build_torch(state: dict, unet: str, seed: int, folder: str | None, cuda: boo
     return config
 
 
+def torch_reference(state: dict, unet: str, seed: int, cuda: bool) -> None:
+    """The torch reference alone (the weights ``build_torch`` gives for the same seed), kept here."""
+    from convert.reference_pair import reference_torch
+
+    ref, _ = reference_torch(*tr.model_configs(unet), seed)
+    state["ref"] = ref.cuda() if cuda else ref
+
+
 def load_jax(state: dict, folder: str | None, config) -> None:
     import jax
 
@@ -122,8 +130,11 @@ def torch_forward(state: dict, dtype: str, b: int, h: int, w: int, layout: str) 
     return _add(state, tr.torch_forward(state["ref"], dtype, b, h, w, layout)), None
 
 
-def jax_train(state: dict, dtype: str, remat: bool, b: int, h: int, w: int) -> tuple[str, dict]:
-    runner, info = tr.jax_train(state["params"], state["config"], dtype, remat, tr.train_batch(b, h, w))
+def jax_train(state: dict, dtype: str, remat: bool, b: int, h: int, w: int, keep_params: bool = True) -> tuple[str, dict]:
+    """``keep_params=False``: the train step takes over the loaded params (donated; no copy in memory)."""
+    params = state["params"] if keep_params else state.pop("params")
+    runner, info = tr.jax_train(params, state["config"], dtype, remat, tr.train_batch(b, h, w), keep_params)
+    del params
     return _add(state, runner), info
 
 
@@ -140,7 +151,8 @@ def drop_runners(state: dict) -> None:
     gc.collect()
 
 
-COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak, build_torch, load_jax, drop_models,
+COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak, build_torch, torch_reference,
+                                    load_jax, drop_models,
                                     jax_forward, torch_forward, jax_train, torch_train, once, drop_runners)}
 
 

@@ -75,3 +75,45 @@ def test_worker_failures_name_the_command():
             w.request("drop_runners")
     finally:
         w.close()
+
+
+def test_train_alone_runs_each_step_in_a_fresh_process(tmp_path, monkeypatch):
+    monkeypatch.setenv("SSD_JAX_COMPILE_CACHE", str(tmp_path / "cache"))  # JAX's first process compiles
+    out = tmp_path / "timing.json"
+    assert main(["--no-forward", "--train", "--train-alone", "--train-unet", "tiny", "--train-size", "32x32",
+                 "--warmup", "1", "--repeats", "2", "--torch-layouts", "nchw", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    rows = {r["runner"]: r for r in rep["train"]}
+    assert set(rows) == {"jax train float32", "torch train float32 nchw"}
+    assert all(r["setting"] == "train 32x32 float32 b1 unet=tiny alone" for r in rows.values())
+    pids = {name: r["stats"]["pid"] for name, r in rows.items()}
+    assert all(len(p) == 2 and len(set(p)) == 2 for p in pids.values())  # one process per timed step
+    assert not set(pids["jax train float32"]) & set(pids["torch train float32 nchw"])
+    jax_row = rows["jax train float32"]
+    assert jax_row["stats"]["n"] == 2 and jax_row["compile_s"] > 0 and len(jax_row["cached_compile_s"]) == 1
+    assert jax_row["ratio"] == jax_row["stats"]["median_s"] / rows["torch train float32 nchw"]["stats"]["median_s"]
+
+
+def test_train_alone_needs_train_and_workers(tmp_path):
+    with pytest.raises(SystemExit, match="--train-alone .* needs --train"):
+        main(["--train-alone", "--json", str(tmp_path / "t.json")])
+    with pytest.raises(SystemExit, match="no --one-process"):
+        main(["--train", "--train-alone", "--one-process", "--json", str(tmp_path / "t.json")])
+
+
+def test_torch_reference_alone_has_the_weights_of_the_pair():
+    """--train-alone's torch processes rebuild the reference from its seed: the JAX side loads the
+    pair's Flax params, so both must hold the same weights."""
+    from flax import traverse_util
+
+    from convert import reference_configs as rc
+    from convert.reference_pair import flax_params_of, reference_pair, reference_torch
+
+    ref, params, _ = reference_pair(rc.TINY_VAE, rc.TINY_UNET, seed=3)
+    alone, config = reference_torch(rc.TINY_VAE, rc.TINY_UNET, seed=3)
+    a, b = ref.state_dict(), alone.state_dict()
+    assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
+    flat, again = (traverse_util.flatten_dict(p) for p in (params, flax_params_of(alone, config)))
+    assert flat.keys() == again.keys() and all(np.array_equal(flat[k], again[k]) for k in flat)
+    other, _ = reference_torch(rc.TINY_VAE, rc.TINY_UNET, seed=4)
+    assert not bool((other.state_dict()["unet.conv_in.weight"] == a["unet.conv_in.weight"]).all())
