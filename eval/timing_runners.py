@@ -138,9 +138,11 @@ def nominal_flops(fn, *args) -> float | None:
 
 
 def _jax_memory(compiled) -> int | None:
+    """Arguments + outputs + temporaries by XLA's buffer assignment, an output that reuses a donated
+    argument's buffer counted once."""
     try:
         m = compiled.memory_analysis()
-        return int(m.temp_size_in_bytes + m.output_size_in_bytes + m.argument_size_in_bytes)
+        return int(m.temp_size_in_bytes + m.output_size_in_bytes + m.argument_size_in_bytes - m.alias_size_in_bytes)
     except (AttributeError, NotImplementedError, TypeError):
         return None
 

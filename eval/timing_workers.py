@@ -70,9 +70,10 @@ def _save_leaves(tree: dict, folder: Path) -> None:
         np.save(path, np.asarray(value, np.float32))
 
 
-def _load_leaves(folder: Path) -> dict:
-    """The nested dict that ``_save_leaves`` wrote to ``folder``."""
-    flat = {path.relative_to(folder).with_suffix("").as_posix(): np.load(path) for path in folder.rglob("*.npy")}
+def _load_leaves(folder: Path, place=lambda a: a) -> dict:
+    """The nested dict that ``_save_leaves`` wrote to ``folder``, each leaf passed through ``place``
+    (e.g. to the device) as it is read."""
+    flat = {path.relative_to(folder).with_suffix("").as_posix(): place(np.load(path)) for path in folder.rglob("*.npy")}
     return traverse_util.unflatten_dict(flat, sep="/")
 
 
@@ -101,10 +102,16 @@ def torch_reference(state: dict, unet: str, seed: int, cuda: bool) -> None:
 
 
 def load_jax(state: dict, folder: str | None, config) -> None:
+    """The params on the device, from ``state`` or one ``.npy`` at a time from ``folder`` (each
+    host copy is freed before the next is read: the full model's host copies, ~4 GB, are never in
+    memory at once next to the device's)."""
     import jax
 
-    params = state.pop("flax_params") if folder is None else _load_leaves(Path(folder))
-    state["params"] = jax.block_until_ready(jax.device_put(params))
+    if folder is None:
+        params = jax.device_put(state.pop("flax_params"))
+    else:
+        params = _load_leaves(Path(folder), lambda a: jax.block_until_ready(jax.device_put(a)))
+    state["params"] = jax.block_until_ready(params)
     state["config"] = config
     del params
     gc.collect()

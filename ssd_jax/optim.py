@@ -31,6 +31,22 @@ def iter_exponential(peak: float, total_steps: int, final_ratio: float = 0.01, w
     return schedule
 
 
+def clip_by_global_norm(max_norm: float, eps: float = 1e-6) -> optax.GradientTransformation:
+    """All gradients times ``min(1, max_norm / (norm + eps))``, ``norm`` their global L2 norm: the
+    rule of torch's ``clip_grad_norm_``. ``optax.clip_by_global_norm`` divides every leaf by the
+    norm, a division that XLA does not duplicate into its two consumers (the Adam moment updates),
+    so every clipped gradient is written to memory: for the full model at 64x64 that was 7.35 GB
+    of temporaries per train step instead of 4.90. One scalar factor multiplies here, and the
+    multiply fuses into both updates."""
+
+    def update(updates, state, params=None):
+        del params
+        factor = jnp.minimum(1.0, max_norm / (optax.global_norm(updates) + eps))
+        return jax.tree_util.tree_map(lambda g: g * factor.astype(g.dtype), updates), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
 def param_labels(trainable: Mapping) -> dict:
     """Label every leaf by its top-level group."""
     return {group: jax.tree_util.tree_map(lambda _: group, sub) for group, sub in trainable.items()}
@@ -43,7 +59,7 @@ def make_optimizer(cfg) -> optax.GradientTransformation:
                            b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps, weight_decay=cfg.weight_decay)
 
     tx = optax.chain(
-        optax.clip_by_global_norm(cfg.grad_clip),
+        clip_by_global_norm(cfg.grad_clip),
         optax.multi_transform({"conditional_decoder": adamw(cfg.lr_decoder), "unet": adamw(cfg.lr_unet)},
                               param_labels),
     )

@@ -4,6 +4,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 import torch
 
@@ -21,7 +22,7 @@ from convert.weights import flax_to_torch, torch_to_flax
 from ssd_jax.checkpoint import SSDConfig
 from ssd_jax.configs import config_from_dict
 from ssd_jax.modeling import param_shapes
-from ssd_jax.optim import iter_exponential, make_optimizer
+from ssd_jax.optim import clip_by_global_norm, iter_exponential, make_optimizer
 from ssd_jax.pipeline import SSDModel
 from ssd_jax.training import make_train_step
 from train.config import TrainConfig
@@ -65,6 +66,41 @@ def _batches(n, b, h, w, seed=0):
         out.append({"rgb": rng.uniform(-1, 1, (b, h, w, 3)).astype(np.float32), "depth": np.where(valid, depth, 0),
                     "valid": valid, "sparse": sparse})
     return out
+
+
+@pytest.mark.parametrize("max_norm", [0.5, 100.0])
+def test_clip_by_global_norm_matches_torch(max_norm):
+    rng = np.random.default_rng(5)
+    grads = {"a": rng.standard_normal((3, 4)).astype(np.float32), "b": {"c": rng.standard_normal(7).astype(np.float32)}}
+    clipped, _ = clip_by_global_norm(max_norm).update(jax.tree_util.tree_map(jnp.asarray, grads), optax.EmptyState())
+    tensors = [torch.nn.Parameter(torch.zeros(g.shape)) for g in (grads["a"], grads["b"]["c"])]
+    for t, g in zip(tensors, (grads["a"], grads["b"]["c"]), strict=True):
+        t.grad = torch.from_numpy(g.copy())
+    torch.nn.utils.clip_grad_norm_(tensors, max_norm)
+    np.testing.assert_allclose(clipped["a"], tensors[0].grad.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(clipped["b"]["c"], tensors[1].grad.numpy(), rtol=1e-6)
+    if max_norm > 10:
+        np.testing.assert_array_equal(clipped["a"], grads["a"])  # under the threshold: untouched
+
+
+def test_clipped_gradients_are_not_written_to_memory():
+    """The clip's factor fuses into the AdamW moment updates: with params and state donated, the
+    update needs no temporaries the size of the gradients (optax.clip_by_global_norm: one per leaf)."""
+    params = {f"w{i}": jnp.ones((256, 256)) for i in range(4)}
+    leaf_bytes = 256 * 256 * 4
+
+    def temp_bytes(clip):
+        tx = optax.chain(clip, optax.adamw(1e-3))
+
+        def step(p, o, g):
+            u, o = tx.update(g, o, p)
+            return optax.apply_updates(p, u), o
+
+        compiled = jax.jit(step, donate_argnums=(0, 1)).lower(params, tx.init(params), params).compile()
+        return compiled.memory_analysis().temp_size_in_bytes
+
+    assert temp_bytes(clip_by_global_norm(1.0)) < leaf_bytes
+    assert temp_bytes(optax.clip_by_global_norm(1.0)) >= 4 * leaf_bytes  # what the test guards against
 
 
 def test_optimizer_step_matches_torch_adamw():
