@@ -14,8 +14,9 @@ fp32 error against the direct convolution: ~2e-6 (F2) and ~2e-5 (F4) relative to
 :func:`conv_general_dilated` has the signature of ``jax.lax.conv_general_dilated`` and is what
 ``ssd_jax.layers.conv`` hands to Flax: under ``auto`` on CPU it takes the Winograd path for the
 large 3x3 stride-1 float32 convolutions, a plain matmul for 1x1 convolutions (XLA:CPU's 1x1
-conv kernel-gradient runs ~25x slower than its forward; the matmul's is as fast), and the direct
-convolution for everything else, so params and results keep their shapes and names.
+conv kernel-gradient runs ~25x slower than its forward; the matmul's is as fast), im2col for the
+other convs on maps of at most 32x32 px (``ssd_jax.im2col``), and the direct convolution for
+everything else, so params and results keep their shapes and names.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+
+from .im2col import im2col_conv
 
 # Transform matrices (B^T, G, A^T) for F(m x m, 3 x 3), interpolation points 0, +-1, (+-2), inf.
 _MATRICES = {
@@ -265,6 +268,16 @@ def _tile(x_shape, kernel_shape) -> int | None:
     return 4
 
 
+SMALL_MAP_PIXELS = 32 * 32  # up to this many input pixels, ``auto`` on CPU convolves by im2col
+
+
+def _small_map(x_shape) -> bool:
+    """Whether a conv not taken by Winograd goes to ``im2col_conv``: ``auto`` on CPU, input maps of
+    at most ``SMALL_MAP_PIXELS`` (larger ones with few channels, e.g. 128x128 x 3, measured
+    faster with XLA's conv)."""
+    return _algorithm == "auto" and _rewrites_enabled() and x_shape[1] * x_shape[2] <= SMALL_MAP_PIXELS
+
+
 def pointwise_conv(x: jax.Array, kernel: jax.Array, precision=None, preferred_element_type=None) -> jax.Array:
     """A 1x1 stride-1 convolution as a matmul: ``[B, H, W, Cin]`` * ``[1, 1, Cin, Cout]`` ->
     ``[B, H, W, Cout]``."""
@@ -272,10 +285,10 @@ def pointwise_conv(x: jax.Array, kernel: jax.Array, precision=None, preferred_el
                            preferred_element_type=preferred_element_type)
 
 
-def _plain_nhwc(lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
-                feature_group_count, batch_group_count) -> bool:
-    """Stride 1, no dilation, no groups, NHWC / HWIO layout."""
-    if rhs.ndim != 4 or tuple(window_strides) != (1, 1) or feature_group_count != 1 or batch_group_count != 1:
+def _plain_nhwc(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
+                batch_group_count) -> bool:
+    """No dilation, no groups, NHWC / HWIO layout (any stride)."""
+    if rhs.ndim != 4 or feature_group_count != 1 or batch_group_count != 1:
         return False
     if not all(d in (None, 1, (1, 1)) for d in (lhs_dilation, rhs_dilation)):
         return False
@@ -292,9 +305,11 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
                          dimension_numbers=None, feature_group_count=1, batch_group_count=1, precision=None,
                          preferred_element_type=None):
     """``jax.lax.conv_general_dilated``, with the Winograd path for eligible 3x3 convs and a
-    matmul for 1x1 convs (``auto`` on CPU, or any ``winograd*`` algorithm)."""
-    plain = _plain_nhwc(lhs, rhs, window_strides, lhs_dilation, rhs_dilation, dimension_numbers,
-                        feature_group_count, batch_group_count)
+    matmul for 1x1 convs (``auto`` on CPU, or any ``winograd*`` algorithm), and under ``auto`` on
+    CPU the other convs on small maps as im2col (``ssd_jax.im2col``)."""
+    plain_strided = _plain_nhwc(lhs, rhs, lhs_dilation, rhs_dilation, dimension_numbers, feature_group_count,
+                                batch_group_count)
+    plain = plain_strided and tuple(window_strides) == (1, 1)
     pads = _pads(padding)
     unpadded = isinstance(padding, str) or pads == [(0, 0), (0, 0)]
     if plain and tuple(rhs.shape[:2]) == (1, 1) and unpadded and _rewrites_enabled():
@@ -306,6 +321,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
         return winograd_conv3x3_f4(lhs, rhs)
     if tile == 2:
         return winograd_conv3x3(lhs, rhs, 2)
+    if plain_strided and pads is not None and _small_map(lhs.shape):
+        return im2col_conv(lhs, rhs, tuple(window_strides), pads, precision, preferred_element_type)
     return lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                     rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
                                     feature_group_count=feature_group_count, batch_group_count=batch_group_count,
