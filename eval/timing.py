@@ -2,7 +2,7 @@
 
     python -m eval.timing                                   # CPU defaults: 256x256 and 640x480, fp32
     python -m eval.timing --sizes 640x480,1216x352,768x480 --dtypes float32,bfloat16 --batch-sizes 1,2,4
-    python -m eval.timing --train [--train-size 256x256] [--train-unet full|half] [--remat]
+    python -m eval.timing --train [--train-size 256x256] [--train-unet full|half] [--remat] [--train-alone]
     python -m eval.timing --second-process                  # compile time, cold vs persistent cache
 
 Both sides hold the same random weights of the full SD2 VAE + Marigold UNet + D_C (no download).
@@ -16,8 +16,10 @@ torch's faster layout. JAX compile time is reported apart. FLOPs come from XLA's
 the compiled function; achieved FLOP/s = FLOPs / median latency, next to a measured matmul peak.
 Peak memory: device allocator peaks on GPU; on CPU the resident-set growth of the worker during
 the call. ``--train`` times one optimizer step (forward + backward + AdamW update, accumulation 1)
-the same way. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the
-kept-heap malloc settings (``ssd_jax.host_malloc``) and the YNNPACK fusion flags
+the same way; with ``--train-alone`` each timed step runs in a fresh process of its own, JAX and
+torch in turns, for models whose two optimizer states do not fit in memory side by side.
+Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
+malloc settings (``ssd_jax.host_malloc``) and the YNNPACK fusion flags
 (``ssd_jax.xla_cpu_flags``), which both workers inherit; ``SSD_JAX_DEFAULT_MALLOC=1`` and
 ``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
 """
@@ -262,7 +264,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train-size", default="256x256")
     ap.add_argument("--train-batch", type=int, default=1)
     ap.add_argument("--train-unet", choices=["full", "half", "tiny"],
-                    help="default: half on CPU (two full optimizer states do not fit in 24 GB), full on GPU")
+                    help="default: half on CPU (two full optimizer states do not fit in 24 GB side by side; "
+                         "--train-alone runs the full one), full on GPU")
     ap.add_argument("--remat", action="store_true", help="train step with rematerialisation (both frameworks)")
     ap.add_argument("--train-alone", action="store_true",
                     help="train step: each timed step in a fresh process of its own, one framework at a time "
