@@ -15,7 +15,7 @@ fp32 error against the direct convolution: ~2e-6 (F2) and ~2e-5 (F4) relative to
 ``ssd_jax.layers.conv`` hands to Flax: under ``auto`` on CPU it takes the Winograd path for the
 large 3x3 stride-1 float32 convolutions, a plain matmul for 1x1 convolutions (XLA:CPU's 1x1
 conv kernel-gradient runs ~25x slower than its forward; the matmul's is as fast), im2col for the
-other convs on maps of at most 32x32 px (``ssd_jax.im2col``), and the direct convolution for
+other convs on maps of at most 32x32 px with >= 256 channels (``ssd_jax.im2col``), and the direct convolution for
 everything else, so params and results keep their shapes and names.
 """
 
@@ -268,14 +268,17 @@ def _tile(x_shape, kernel_shape) -> int | None:
     return 4
 
 
-SMALL_MAP_PIXELS = 32 * 32  # up to this many input pixels, ``auto`` on CPU convolves by im2col
+SMALL_MAP_PIXELS = 32 * 32  # up to this many input pixels ...
+SMALL_MAP_MIN_CHANNELS = 256  # ... and at least this many input channels, ``auto`` on CPU uses im2col
 
 
 def _small_map(x_shape) -> bool:
     """Whether a conv not taken by Winograd goes to ``im2col_conv``: ``auto`` on CPU, input maps of
-    at most ``SMALL_MAP_PIXELS`` (larger ones with few channels, e.g. 128x128 x 3, measured
-    faster with XLA's conv)."""
-    return _algorithm == "auto" and _rewrites_enabled() and x_shape[1] * x_shape[2] <= SMALL_MAP_PIXELS
+    at most ``SMALL_MAP_PIXELS`` with at least ``SMALL_MAP_MIN_CHANNELS`` channels, where reading
+    the kernel is the work (larger maps with few channels, e.g. 128x128 x 3, measured faster with
+    XLA's conv; with all convs of <= 32x32 px on im2col, the demo's tiny model trained ~30% slower)."""
+    _, h, w, c = x_shape
+    return _algorithm == "auto" and _rewrites_enabled() and h * w <= SMALL_MAP_PIXELS and c >= SMALL_MAP_MIN_CHANNELS
 
 
 def pointwise_conv(x: jax.Array, kernel: jax.Array, precision=None, preferred_element_type=None) -> jax.Array:

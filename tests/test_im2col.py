@@ -44,8 +44,8 @@ def test_a_kernel_larger_than_the_input_is_refused():
 
 
 def test_auto_on_cpu_sends_small_maps_to_im2col():
-    """Under ``auto`` on CPU: 3x3 convs (stride 1 or 2) on maps of <= 32x32 px become one matmul,
-    larger maps with few channels keep lax.conv; ``direct`` and the forced Winograd algorithms
+    """Under ``auto`` on CPU: 3x3 convs (stride 1 or 2) on maps of <= 32x32 px with >= 256 channels
+    become one matmul, larger maps and fewer channels keep lax.conv; ``direct`` and the forced Winograd algorithms
     never take im2col (they convolve what Winograd does not take with lax.conv)."""
     def ops(layer, x, alg):
         params = layer.init(jax.random.PRNGKey(0), x)
@@ -53,11 +53,13 @@ def test_auto_on_cpu_sends_small_maps_to_im2col():
             jaxpr = str(jax.make_jaxpr(lambda p: layer.apply(p, x))(params))
         return ("dot_general" in jaxpr, "conv_general_dilated" in jaxpr)
 
-    small, strided_small = jnp.zeros((1, 16, 16, 320)), jnp.zeros((1, 32, 32, 64))
+    small, strided_small = jnp.zeros((1, 16, 16, 320)), jnp.zeros((1, 32, 32, 256))
+    downsampler = conv(256, 3, stride=2, padding=((0, 1), (0, 1)))
     assert ops(conv(320, 3), small, "auto") == (True, False)
-    assert ops(conv(64, 3, stride=2, padding=((0, 1), (0, 1))), strided_small, "auto") == (True, False)
+    assert ops(downsampler, strided_small, "auto") == (True, False)
     assert ops(conv(8, 3), jnp.zeros((1, 48, 40, 3)), "auto") == (False, True)  # 1920 px, 3 channels
+    assert ops(conv(64, 3), jnp.zeros((1, 16, 16, 128)), "auto") == (False, True)  # 128 channels
     assert ops(conv(320, 3), small, "direct") == (False, True)
     for alg in ("direct", "winograd2", "winograd4"):  # stride 2: not Winograd, and im2col is auto's only
-        assert ops(conv(64, 3, stride=2, padding=((0, 1), (0, 1))), strided_small, alg) == (False, True), alg
-    assert winograd.SMALL_MAP_PIXELS == 32 * 32
+        assert ops(downsampler, strided_small, alg) == (False, True), alg
+    assert (winograd.SMALL_MAP_PIXELS, winograd.SMALL_MAP_MIN_CHANNELS) == (32 * 32, 256)

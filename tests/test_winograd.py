@@ -92,9 +92,7 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
     p3 = l3.init(jax.random.PRNGKey(2), small)
     with winograd.conv_algorithm_scope("direct"):
         want = l3.apply(p3, small)
-    # auto: 8x8x16 goes to im2col (tests/test_im2col.py)
-    assert "conv_general_dilated" not in str(jax.make_jaxpr(lambda p: l3.apply(p, small))(p3))
-    assert rel(l3.apply(p3, small), want) < 1e-6
+    np.testing.assert_array_equal(l3.apply(p3, small), want)  # auto: 8x8x16 stays direct
     with pytest.raises(ValueError, match="conv algorithm"):
         winograd.set_conv_algorithm("fft")
 
