@@ -232,7 +232,7 @@ def torch_forward(ref, dtype: str, b: int, h: int, w: int, layout: str) -> Runne
 
 PAPER_OPTIM = SimpleNamespace(steps=20000, warmup_steps=100, final_lr_ratio=0.01, lr_decoder=3e-5, lr_unet=3e-6,
                               adam_b1=0.9, adam_b2=0.999, adam_eps=1e-8, weight_decay=1e-2, grad_clip=1.0,
-                              accumulation=1)
+                              grad_clip_fused=True, accumulation=1)  # the fused clip: the full model fits 24 GB
 
 
 def train_batch(b: int, h: int, w: int, seed: int = 0) -> dict:

@@ -37,7 +37,8 @@ def clip_by_global_norm(max_norm: float, eps: float = 1e-6) -> optax.GradientTra
     norm, a division that XLA does not duplicate into its two consumers (the Adam moment updates),
     so every clipped gradient is written to memory: for the full model at 64x64 that was 7.35 GB
     of temporaries per train step instead of 4.90. One scalar factor multiplies here, and the
-    multiply fuses into both updates."""
+    multiply fuses into both updates. Opt-in (``grad_clip_fused``): with it the README's demo (a
+    tiny model) trained in 252 s instead of 207 s on CPU; not yet understood."""
 
     def update(updates, state, params=None):
         del params
@@ -53,13 +54,14 @@ def param_labels(trainable: Mapping) -> dict:
 
 
 def make_optimizer(cfg) -> optax.GradientTransformation:
-    """clip(global norm) -> per-group AdamW with its own schedule, wrapped in MultiSteps for accumulation."""
+    """clip(global norm) -> per-group AdamW with its own schedule, wrapped in MultiSteps for accumulation.
+    ``cfg.grad_clip_fused`` (default off) clips with ``clip_by_global_norm`` instead of optax's."""
     def adamw(peak):
         return optax.adamw(iter_exponential(peak, cfg.steps, cfg.final_lr_ratio, cfg.warmup_steps),
                            b1=cfg.adam_b1, b2=cfg.adam_b2, eps=cfg.adam_eps, weight_decay=cfg.weight_decay)
 
     tx = optax.chain(
-        clip_by_global_norm(cfg.grad_clip),
+        (clip_by_global_norm if getattr(cfg, "grad_clip_fused", False) else optax.clip_by_global_norm)(cfg.grad_clip),
         optax.multi_transform({"conditional_decoder": adamw(cfg.lr_decoder), "unet": adamw(cfg.lr_unet)},
                               param_labels),
     )

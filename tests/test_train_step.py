@@ -101,6 +101,17 @@ def test_clipped_gradients_are_not_written_to_memory():
 
     assert temp_bytes(clip_by_global_norm(1.0)) < leaf_bytes
     assert temp_bytes(optax.clip_by_global_norm(1.0)) >= 4 * leaf_bytes  # what the test guards against
+    # make_optimizer takes it with grad_clip_fused (the default keeps optax's)
+    params = {"unet": params, "conditional_decoder": {"w": jnp.ones((256, 256))}}
+    for fused, small in ((True, True), (False, False)):
+        tx = make_optimizer(TrainConfig(grad_clip_fused=fused, accumulation=1))
+
+        def step(p, o, g, tx=tx):
+            u, o = tx.update(g, o, p)
+            return optax.apply_updates(p, u), o
+
+        temp = jax.jit(step, donate_argnums=(0, 1)).lower(params, tx.init(params), params).compile()
+        assert (temp.memory_analysis().temp_size_in_bytes < leaf_bytes) == small, fused
 
 
 def test_optimizer_step_matches_torch_adamw():

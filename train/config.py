@@ -41,6 +41,9 @@ class TrainConfig:
     adam_b2: float = 0.999
     adam_eps: float = 1e-8
     grad_clip: float = 1.0
+    # Clip by one scalar factor that XLA fuses into the Adam updates (ssd_jax.optim.clip_by_global_norm):
+    # 2.3 GB less memory for the full model's step, but the demo trained 22% slower on CPU.
+    grad_clip_fused: bool = False
     dtype: str = "float32"  # compute dtype; params and optimizer state stay float32
     remat: bool = False
     shard_params: bool = False  # shard params/optimizer state over the data axis (saves memory)
