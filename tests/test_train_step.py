@@ -89,9 +89,8 @@ def test_clipped_gradients_are_not_written_to_memory():
     params = {f"w{i}": jnp.ones((256, 256)) for i in range(4)}
     leaf_bytes = 256 * 256 * 4
 
-    def temp_bytes(clip):
-        tx = optax.chain(clip, optax.adamw(1e-3))
-
+    def temp_bytes(tx, params):
+        """XLA's temporaries of one donated update by ``tx`` (the params as their own gradients)."""
         def step(p, o, g):
             u, o = tx.update(g, o, p)
             return optax.apply_updates(p, u), o
@@ -99,19 +98,14 @@ def test_clipped_gradients_are_not_written_to_memory():
         compiled = jax.jit(step, donate_argnums=(0, 1)).lower(params, tx.init(params), params).compile()
         return compiled.memory_analysis().temp_size_in_bytes
 
-    assert temp_bytes(clip_by_global_norm(1.0)) < leaf_bytes
-    assert temp_bytes(optax.clip_by_global_norm(1.0)) >= 4 * leaf_bytes  # what the test guards against
+    assert temp_bytes(optax.chain(clip_by_global_norm(1.0), optax.adamw(1e-3)), params) < leaf_bytes
+    # what the test guards against
+    assert temp_bytes(optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(1e-3)), params) >= 4 * leaf_bytes
     # make_optimizer takes it with grad_clip_fused (the default keeps optax's)
-    params = {"unet": params, "conditional_decoder": {"w": jnp.ones((256, 256))}}
+    groups = {"unet": params, "conditional_decoder": {"w": jnp.ones((256, 256))}}
     for fused, small in ((True, True), (False, False)):
         tx = make_optimizer(TrainConfig(grad_clip_fused=fused, accumulation=1))
-
-        def step(p, o, g, tx=tx):
-            u, o = tx.update(g, o, p)
-            return optax.apply_updates(p, u), o
-
-        temp = jax.jit(step, donate_argnums=(0, 1)).lower(params, tx.init(params), params).compile()
-        assert (temp.memory_analysis().temp_size_in_bytes < leaf_bytes) == small, fused
+        assert (temp_bytes(tx, groups) < leaf_bytes) == small, fused
 
 
 def test_optimizer_step_matches_torch_adamw():
