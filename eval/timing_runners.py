@@ -70,8 +70,9 @@ class Runner:
         """One call: ``(seconds, memory bytes or None, process counters)``, the counters being this
         process's user and system CPU seconds, minor page faults and (CPU) peak resident set during
         the call, and its process id; also appended to ``times`` / ``memory`` / ``counters`` when
-        ``record``. ``memory`` is the device allocator's peak on GPU, the resident set's growth during the call on CPU
-        (near 0 where freed memory stays in the process, e.g. under glibc malloc tunables)."""
+        ``record``. ``memory`` is the device allocator's peak on GPU, the resident set's growth
+        during the call on CPU (near 0 where freed memory stays in the process, e.g. under glibc
+        malloc tunables)."""
         if self.setup:
             self.setup()
         if self.reset_memory:
