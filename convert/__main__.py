@@ -1,6 +1,6 @@
 """Convert between a diffusers Marigold pipeline folder and an ssd-jax checkpoint.
 
-    python -m convert --src DIR --out CKPT [--text-embedding FILE.npy] [--variant fp16] [--force]
+    python -m convert --src DIR --out CKPT [--text-embedding FILE.npy] [--variant fp16] [--condition-mask] [--force]
     python -m convert --export CKPT --out DIR [--force]
 """
 
@@ -27,12 +27,16 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="checkpoint (with --src) or folder (with --export) to write")
     p.add_argument("--text-embedding", help="empty-prompt embedding .npy [77, D] when DIR has no text_encoder/")
     p.add_argument("--variant", help="weights variant to read, e.g. fp16")
+    p.add_argument("--condition-mask", action="store_true", default=None,
+                   help="a D_C initialised from the VAE takes C x3 + a validity-mask channel (default: C x3, "
+                        "the paper's condition); a conditional_decoder/ folder brings its own")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
         if args.src:
-            out = import_pipeline(args.src, args.out, args.text_embedding, args.variant, args.force)
+            out = import_pipeline(args.src, args.out, args.text_embedding, args.variant, args.force,
+                                  args.condition_mask)
             print(f"wrote ssd-jax checkpoint {out}")
         else:
             out = export_pipeline(args.export, args.out, args.force)

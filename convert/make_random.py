@@ -48,9 +48,10 @@ def write_tiny_clip(folder: Path, hidden: int, seed: int = 0) -> None:
 
 
 def make_random_pipeline(folder: str | Path, tiny: bool = True, text_encoder: bool = True,
-                         conditional_decoder: bool = False, seed: int = 0) -> Path:
+                         conditional_decoder: bool = False, seed: int = 0, condition_mask: bool = False) -> Path:
     """Write the folder and return it. ``conditional_decoder=True`` adds a torch reference D_C
-    with random (non-zero) fusion weights; ``text_encoder=False`` writes ``text_embedding.npy``."""
+    with random (non-zero) fusion weights (3-channel condition, or 4 with ``condition_mask``, its
+    mask weights random too); ``text_encoder=False`` writes ``text_embedding.npy``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     vae_cfg, unet_cfg = (rc.TINY_VAE, rc.TINY_UNET) if tiny else (rc.SD2_VAE, rc.MARIGOLD_UNET)
@@ -72,13 +73,14 @@ def make_random_pipeline(folder: str | Path, tiny: bool = True, text_encoder: bo
         from .torch_conditional_decoder import TorchConditionalDecoder
 
         torch.manual_seed(seed + 2)
-        dc = TorchConditionalDecoder(vae_cfg).eval()
+        dc = TorchConditionalDecoder(vae_cfg, 4 if condition_mask else 3).eval()
         randomize_vectors_(dc, seed + 2)
         with torch.no_grad():
             for f in dc.fusion:
                 f.weight.normal_(0, 0.05)
                 f.bias.normal_(0, 0.05)
-            dc.condition_encoder.conv_in.weight[:, 3].normal_(0, 0.1)
+            if condition_mask:
+                dc.condition_encoder.conv_in.weight[:, 3].normal_(0, 0.1)
         dc.save_pretrained(folder / "conditional_decoder")
     return folder
 
@@ -110,11 +112,13 @@ def main(argv=None) -> int:
     p.add_argument("--text-encoder", action="store_true",
                    help="write a tiny random CLIP text_encoder/ + tokenizer/ (else text_embedding.npy)")
     p.add_argument("--conditional-decoder", action="store_true", help="also write a random torch D_C")
+    p.add_argument("--condition-mask", action="store_true",
+                   help="that D_C takes the 4-channel condition (C x3 + validity mask) instead of the paper's 3")
     args = p.parse_args(argv)
     if args.out.exists() and any(args.out.iterdir()):
         raise SystemExit(f"error: {args.out} exists and is not empty")
     make_random_pipeline(args.out, tiny=args.tiny, text_encoder=args.text_encoder,
-                         conditional_decoder=args.conditional_decoder)
+                         conditional_decoder=args.conditional_decoder, condition_mask=args.condition_mask)
     write_demo_inputs(args.out / "demo")
     print(f"wrote random-weight pipeline folder {args.out} and demo inputs {args.out / 'demo'}")
     return 0

@@ -3,7 +3,9 @@
 Folder layout: ``vae/`` (AutoencoderKL), ``unet/`` (UNet2DConditionModel), ``scheduler/``
 (``scheduler_config.json``), optionally ``text_encoder/`` + ``tokenizer/`` (CLIP) and
 ``conditional_decoder/`` (the torch reference D_C). Without ``conditional_decoder/``, D_C is
-initialised from the VAE (at init it equals the VAE decoder).
+initialised from the VAE (at init it equals the VAE decoder), with the paper's 3-channel
+condition or, with ``condition_mask``, the 4-channel one; with it, its ``config.json``'s
+``condition_channels`` decides.
 """
 
 from __future__ import annotations
@@ -16,7 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
-from ssd_jax.conditional_decoder import ConditionalDecoder, conditional_decoder_from_vae
+from ssd_jax.conditional_decoder import (
+    condition_channels,
+    conditional_decoder_from_vae,
+    conditional_decoder_shapes,
+)
 from ssd_jax.configs import VAEConfig
 from ssd_jax.scheduler import SchedulerConfig
 
@@ -29,33 +35,34 @@ log = logging.getLogger(__name__)
 DC_CLASS = "ConditionalDecoder"
 
 
-def conditional_decoder_shapes(config: VAEConfig) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    dc = ConditionalDecoder(config)
-    f = 2 ** (len(config.block_out_channels) - 1)
-    z = jnp.zeros((1, 2, 2, config.latent_channels))
-    c = jnp.zeros((1, 2 * f, 2 * f, 4))
-    return jax.eval_shape(lambda: dc.init(jax.random.PRNGKey(0), z, c))["params"]
+LEGACY_CONDITION_CHANNELS = 4  # a conditional_decoder/config.json without the key predates the 3-channel condition
 
 
-def load_conditional_decoder(folder: Path, vae_config: VAEConfig) -> dict:
+def load_conditional_decoder(folder: Path, vae_config: VAEConfig) -> tuple[dict, bool]:
+    """``(D_C params, condition_mask)`` from a ``conditional_decoder/`` folder."""
     raw = read_config(folder)
     if raw.get("_class_name") != DC_CLASS:
         raise CheckpointFormatError(f"{folder}/config.json is for {raw.get('_class_name')!r}, expected {DC_CLASS!r}")
+    channels = raw.get("condition_channels", LEGACY_CONDITION_CHANNELS)
+    if channels not in (3, 4):
+        raise CheckpointFormatError(f"{folder}/config.json: condition_channels must be 3 or 4, got {channels!r}")
     dc_vae = VAEConfig.from_diffusers(raw["vae"])
     if dc_vae.block_out_channels != vae_config.block_out_channels or dc_vae.latent_channels != vae_config.latent_channels:
         raise CheckpointFormatError(f"{folder}: conditional decoder built for VAE widths {dc_vae.block_out_channels}, "
                                     f"the pipeline's VAE has {vae_config.block_out_channels}")
     state = find_weights(folder)
-    return torch_to_flax(state, conditional_decoder_shapes(dc_vae), what=f"conditional decoder {folder}",
-                         loader=state.__getitem__)
+    mask = channels == 4
+    return torch_to_flax(state, conditional_decoder_shapes(dc_vae, mask), what=f"conditional decoder {folder}",
+                         loader=state.__getitem__), mask
 
 
 def import_pipeline(src: str | Path, out: str | Path, text_embedding: str | Path | None = None,
-                    variant: str | None = None, overwrite: bool = False) -> Path:
-    """Convert a diffusers pipeline folder into an ssd-jax checkpoint at ``out``."""
+                    variant: str | None = None, overwrite: bool = False, condition_mask: bool | None = None) -> Path:
+    """Convert a diffusers pipeline folder into an ssd-jax checkpoint at ``out``.
+
+    ``condition_mask``: the condition variant of a D_C initialised from the VAE (default False,
+    the paper's 3 channels); a ``conditional_decoder/`` folder brings its own, and a different
+    explicit value is refused."""
     src = Path(src)
     if not src.is_dir():
         raise CheckpointFormatError(f"pipeline folder {src} does not exist")
@@ -70,8 +77,7 @@ def import_pipeline(src: str | Path, out: str | Path, text_embedding: str | Path
     scheduler = SchedulerConfig.from_diffusers(json.loads(sched_file.read_text()))
     vae_cfg, vae = load_model(src / "vae", variant)
     unet_cfg, unet = load_model(src / "unet", variant)
-    config = SSDConfig(vae_cfg, unet_cfg, scheduler)
-    dim = config.text_embedding_dim
+    dim = SSDConfig(vae_cfg, unet_cfg, scheduler).text_embedding_dim
     if text_embedding is not None:
         emb = load_embedding_file(text_embedding, dim)
     elif (src / "text_encoder").is_dir() and (src / "tokenizer").is_dir():
@@ -80,15 +86,24 @@ def import_pipeline(src: str | Path, out: str | Path, text_embedding: str | Path
     else:
         raise EmbeddingError(f"{src} has no text_encoder/ + tokenizer/ to compute the empty-prompt embedding: "
                              "pass --text-embedding FILE.npy ([77, D])")
-    if (src / "conditional_decoder").is_dir():
-        dc = load_conditional_decoder(src / "conditional_decoder", vae_cfg)
-        log.info("conditional decoder ported from %s", src / "conditional_decoder")
+    from_vae = not (src / "conditional_decoder").is_dir()
+    if not from_vae:
+        dc, mask = load_conditional_decoder(src / "conditional_decoder", vae_cfg)
+        if condition_mask is not None and condition_mask != mask:
+            raise CheckpointFormatError(
+                f"{src / 'conditional_decoder'} takes a {condition_channels(mask)}-channel condition; it cannot be "
+                f"converted {'with' if condition_mask else 'without'} the validity-mask channel")
+        log.info("conditional decoder ported from %s (%d-channel condition)", src / "conditional_decoder",
+                 condition_channels(mask))
     else:
-        dc = conditional_decoder_from_vae(vae, vae_cfg)
-        log.info("no conditional_decoder/: D_C initialised from the VAE (equals D until fine-tuned)")
+        mask = bool(condition_mask)
+        dc = conditional_decoder_from_vae(vae, vae_cfg, mask)
+        log.info("no conditional_decoder/: D_C initialised from the VAE (equals D until fine-tuned), "
+                 "%d-channel condition", condition_channels(mask))
+    config = SSDConfig(vae_cfg, unet_cfg, scheduler, condition_mask=mask)
     params = {"vae_encoder": {"encoder": vae["encoder"], **({"quant_conv": vae["quant_conv"]} if "quant_conv" in vae else {})},
               "unet": unet, "conditional_decoder": dc, "text_embedding": emb}
-    return save_checkpoint(out, params, config, overwrite=overwrite)
+    return save_checkpoint(out, params, config, overwrite=overwrite, decoder_is_vae=from_vae)
 
 
 def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = False) -> Path:
@@ -114,7 +129,8 @@ def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = F
     (tmp / "scheduler" / "scheduler_config.json").write_text(json.dumps(
         {"_class_name": "DDIMScheduler", **config.scheduler.to_dict()}, indent=2))
     write_model_folder(tmp / "conditional_decoder",
-                       {"_class_name": DC_CLASS, "vae": config.vae.to_diffusers(), "condition_channels": 4},
+                       {"_class_name": DC_CLASS, "vae": config.vae.to_diffusers(),
+                        "condition_channels": condition_channels(config.condition_mask)},
                        flax_to_torch(dc))
     np.save(tmp / "text_embedding.npy", np.asarray(params["text_embedding"], np.float32))
     (tmp / "model_index.json").write_text(json.dumps({

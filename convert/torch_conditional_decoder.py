@@ -3,8 +3,10 @@
 Same architecture and parameter names as ``ssd_jax.conditional_decoder`` (see its docstring for
 the design), so a D_C trained in either framework moves to the other with ``convert.weights``.
 On disk (``conditional_decoder/`` of a pipeline folder): ``config.json`` ({"_class_name":
-"ConditionalDecoder", "vae": <AutoencoderKL config>, "condition_channels": 4}) and
-``diffusion_pytorch_model.safetensors``.
+"ConditionalDecoder", "vae": <AutoencoderKL config>, "condition_channels": 3 or 4}) and
+``diffusion_pytorch_model.safetensors``. ``condition_channels`` 3 is the paper's condition (C
+replicated), 4 adds the validity mask; a config without the key is 4 (written before the
+3-channel condition).
 """
 
 from __future__ import annotations
@@ -21,18 +23,18 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 CLASS_NAME = "ConditionalDecoder"
-CONDITION_CHANNELS = 4
+LEGACY_CONDITION_CHANNELS = 4  # config.json files written before the key existed
 
 
 class TorchConditionEncoder(nn.Module):
-    """F: ``[B, 4, H, W]`` -> feature maps by fusion level 0..n_blocks."""
+    """F: ``[B, condition_channels, H, W]`` -> feature maps by fusion level 0..n_blocks."""
 
-    def __init__(self, vae_config: Mapping):
+    def __init__(self, vae_config: Mapping, condition_channels: int = 3):
         super().__init__()
         widths = list(vae_config["block_out_channels"])
         groups = vae_config.get("norm_num_groups", 32)
         layers = vae_config.get("layers_per_block", 1)
-        self.conv_in = nn.Conv2d(CONDITION_CHANNELS, widths[0], 3, padding=1)
+        self.conv_in = nn.Conv2d(condition_channels, widths[0], 3, padding=1)
         self.down_blocks = nn.ModuleList()
         prev = widths[0]
         for i, w in enumerate(widths):
@@ -62,11 +64,14 @@ class TorchConditionEncoder(nn.Module):
 
 
 class TorchConditionalDecoder(nn.Module):
-    """D_C: unscaled latent ``[B, 4, h, w]`` + condition ``[B, 4, 8h, 8w]`` -> ``[B, 3, 8h, 8w]``."""
+    """D_C: unscaled latent ``[B, 4, h, w]`` + condition ``[B, 3 or 4, 8h, 8w]`` -> ``[B, 3, 8h, 8w]``."""
 
-    def __init__(self, vae_config: Mapping):
+    def __init__(self, vae_config: Mapping, condition_channels: int = 3):
         super().__init__()
+        if condition_channels not in (3, 4):
+            raise ValueError(f"condition_channels must be 3 or 4, got {condition_channels!r}")
         self.vae_config = dict(vae_config)
+        self.condition_channels = condition_channels
         widths = list(vae_config["block_out_channels"])
         latent = vae_config.get("latent_channels", 4)
         self.post_quant_conv = nn.Conv2d(latent, latent, 1) if vae_config.get("use_post_quant_conv", True) else None
@@ -75,7 +80,7 @@ class TorchConditionalDecoder(nn.Module):
                                layers_per_block=vae_config.get("layers_per_block", 1),
                                norm_num_groups=vae_config.get("norm_num_groups", 32), act_fn="silu",
                                mid_block_add_attention=vae_config.get("mid_block_add_attention", True))
-        self.condition_encoder = TorchConditionEncoder(vae_config)
+        self.condition_encoder = TorchConditionEncoder(vae_config, condition_channels)
         rw = widths[::-1]
         self.fusion = nn.ModuleList([nn.Conv2d(2 * c, c, 1) for c in [rw[0]] + rw])
         for f in self.fusion:
@@ -102,12 +107,13 @@ class TorchConditionalDecoder(nn.Module):
         save_file({k: v.contiguous() for k, v in self.state_dict().items()}, folder / "diffusion_pytorch_model.safetensors",
                   metadata={"format": "pt"})
         (folder / "config.json").write_text(json.dumps(
-            {"_class_name": CLASS_NAME, "vae": self.vae_config, "condition_channels": CONDITION_CHANNELS}, indent=2))
+            {"_class_name": CLASS_NAME, "vae": self.vae_config, "condition_channels": self.condition_channels},
+            indent=2))
 
     @classmethod
     def from_pretrained(cls, folder: str | Path) -> "TorchConditionalDecoder":
         folder = Path(folder)
         cfg = json.loads((folder / "config.json").read_text())
-        model = cls(cfg["vae"])
+        model = cls(cfg["vae"], cfg.get("condition_channels", LEGACY_CONDITION_CHANNELS))
         model.load_state_dict(load_file(folder / "diffusion_pytorch_model.safetensors"), strict=True)
         return model.eval()

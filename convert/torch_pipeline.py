@@ -31,10 +31,13 @@ class TorchSSD(torch.nn.Module):
             out[i] = torch.where(valid[i], n.clamp(-1, 1), torch.zeros_like(n))
         return out
 
+    def condition(self, c: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``[B, H, W]`` normalised C (0 where missing) -> D_C's ``[B, 3, H, W]`` (or 4 with the mask)."""
+        return torch.stack([c, c, c, valid.float()] if self.decoder.condition_channels == 4 else [c, c, c], dim=1)
+
     def relative_depth(self, rgb: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
         valid = sparse > 0
-        c = self.normalise(sparse, valid)
-        cond = torch.stack([c, c, c, valid.float()], dim=1)
+        cond = self.condition(self.normalise(sparse, valid), valid)
         latent = self.vae.encode(rgb).latent_dist.mean * self.scaling
         x_t = torch.zeros_like(latent)
         emb = self.text_embedding.expand(rgb.shape[0], -1, -1)

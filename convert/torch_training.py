@@ -21,7 +21,7 @@ def torch_loss(ref: TorchSSD, batch) -> torch.Tensor:
         n = (2 * (depth[i] - lo) / torch.clamp(hi - lo, min=1e-6) - 1).clamp(-1, 1)
         target[i] = torch.where(valid[i], n, 0.0)
         cond_c[i] = torch.where(sparse[i], n, 0.0)
-    cond = torch.stack([cond_c, cond_c, cond_c, sparse.float()], 1)
+    cond = ref.condition(cond_c, sparse)
     rgb = torch.from_numpy(batch["rgb"]).permute(0, 3, 1, 2)
     with torch.no_grad():
         latent = ref.vae.encode(rgb).latent_dist.mean * ref.scaling

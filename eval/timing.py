@@ -68,9 +68,9 @@ def compile_probe(h: int, w: int, unet: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from convert.pipeline_folder import conditional_decoder_shapes
     from ssd_jax import compile_cache
     from ssd_jax.checkpoint import SSDConfig
+    from ssd_jax.conditional_decoder import conditional_decoder_shapes
     from ssd_jax.configs import config_from_dict
     from ssd_jax.modeling import param_shapes
     from ssd_jax.pipeline import SSDModel

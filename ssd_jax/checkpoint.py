@@ -4,7 +4,11 @@ embedding and the scheduler constants.
 Layout (an Orbax composite checkpoint directory):
 - ``params``: ``{"vae_encoder": {encoder, quant_conv}, "unet": ..., "conditional_decoder": ...,
   "text_embedding": [77, D]}`` float32;
-- ``meta`` (JSON): ``{"format": "ssd-jax", "version": 1, "config": SSDConfig.to_dict()}``.
+- ``meta`` (JSON): ``{"format": "ssd-jax", "version": 2, "config": SSDConfig.to_dict(),
+  "decoder_is_vae": bool}``. ``decoder_is_vae``: D_C's decoder is the VAE's own (a fresh
+  conversion), so the plain VAE decoder can be run from it (the E2E + LS baseline).
+
+Version 1 checkpoints (written before the 3-channel condition) load as the mask variant.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ import numpy as np
 from .configs import ConfigError, UNetConfig, VAEConfig
 from .scheduler import SchedulerConfig
 
-FORMAT, VERSION = "ssd-jax", 1
+FORMAT, VERSION = "ssd-jax", 2
+READABLE_VERSIONS = (1, 2)
 PARAM_GROUPS = ("vae_encoder", "unet", "conditional_decoder", "text_embedding")
 
 
@@ -37,6 +42,8 @@ class SSDConfig:
     unet: UNetConfig
     scheduler: SchedulerConfig = SchedulerConfig()
     timestep: int = 999
+    # D_C's condition: C replicated to 3 channels (the paper), or with a 4th validity-mask channel.
+    condition_mask: bool = False
 
     def __post_init__(self):
         if self.unet.in_channels != 2 * self.vae.latent_channels:
@@ -48,20 +55,27 @@ class SSDConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {"vae": self.vae.to_diffusers(), "unet": self.unet.to_diffusers(),
-                "scheduler": self.scheduler.to_dict(), "timestep": self.timestep}
+                "scheduler": self.scheduler.to_dict(), "timestep": self.timestep,
+                "condition_mask": self.condition_mask}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> SSDConfig:
+        """``condition_mask`` absent (configs written before the 3-channel condition): True."""
+        mask = d.get("condition_mask", True)
+        if not isinstance(mask, bool):
+            raise ConfigError(f"condition_mask must be true or false, got {mask!r}")
         return cls(VAEConfig.from_diffusers(d["vae"]), UNetConfig.from_diffusers(d["unet"]),
-                   SchedulerConfig.from_diffusers(d["scheduler"]), int(d["timestep"]))
+                   SchedulerConfig.from_diffusers(d["scheduler"]), int(d["timestep"]), mask)
 
     @property
     def text_embedding_dim(self) -> int:
         return self.unet.cross_attention_dim_tuple[0]
 
 
-def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwrite: bool = False) -> Path:
+def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwrite: bool = False,
+                    decoder_is_vae: bool = False) -> Path:
     """Write an inference checkpoint. Refuses to replace an existing path unless ``overwrite``.
+    ``decoder_is_vae``: D_C was initialised from the VAE and not trained (see the module docstring).
 
     Orbax writes to a temporary directory and renames it when complete, so an interrupted save
     never leaves a checkpoint that loads.
@@ -75,7 +89,11 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
     tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in PARAM_GROUPS})
-    meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict()}
+    from .conditional_decoder import has_condition_mask
+
+    if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
+        raise CheckpointError(f"the conditional decoder's params do not match condition_mask={config.condition_mask}")
+    meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict(), "decoder_is_vae": bool(decoder_is_vae)}
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
         ckpt.save(path, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)),
                   force=overwrite)
@@ -98,9 +116,23 @@ def read_meta(path: str | Path) -> dict:
         raise CheckpointError(f"{meta_file} is corrupt: {e}") from None
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a checkpoint of format {meta.get('format')!r}, not {FORMAT!r}")
-    if meta.get("version") != VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {meta.get('version')}, this ssd-jax reads {VERSION}")
+    if meta.get("version") not in READABLE_VERSIONS:
+        raise CheckpointError(f"{path} has checkpoint version {meta.get('version')}, this ssd-jax reads "
+                              f"{', '.join(map(str, READABLE_VERSIONS))}")
+    if meta["version"] == 1:
+        meta["config"] = {**meta["config"], "condition_mask": True}
     return meta
+
+
+def decoder_is_vae(path: str | Path, params: Mapping) -> bool:
+    """Whether the checkpoint's D_C decoder is the VAE decoder itself (a fresh conversion). A
+    version-1 checkpoint does not say: it counts as one when all its fusion convs are zero."""
+    meta = read_meta(path)
+    if "decoder_is_vae" in meta:
+        return bool(meta["decoder_is_vae"])
+    dc = params["conditional_decoder"]
+    return not any(np.any(np.asarray(v["kernel"])) or np.any(np.asarray(v["bias"]))
+                   for k, v in dc.items() if k.startswith("fusion."))
 
 
 def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
@@ -116,4 +148,9 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     missing = [g for g in PARAM_GROUPS if g not in params]
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks the param group(s) {missing}")
+    from .conditional_decoder import has_condition_mask
+
+    if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
+        raise CheckpointError(f"checkpoint {path}: its meta says condition_mask={config.condition_mask} but the "
+                              "conditional decoder's conv_in does not match")
     return dict(params), config

@@ -2,10 +2,12 @@
 
 D_C = the VAE decoder D + a condition feature extractor F built from the VAE encoder's blocks.
 
-Condition input ``[B, H, W, 4]``: the sparse depth C normalised to [-1, 1] repeated on 3
-channels (as Marigold feeds depth to the VAE), and a validity mask (1 measured, 0 missing; C is 0
-where missing). The mask is what tells a missing pixel from a measured mid-range depth; its
-``conv_in`` weights start at zero, so F initialised from E first sees the depth alone.
+Condition input, as in the paper (Sec. 3.2): the sparse depth C normalised to [-1, 1] and
+replicated to 3 channels, ``[B, H, W, 3]``, so F's ``conv_in`` is E's own. A missing pixel is
+C = 0 (the paper does not say; 0 is the middle of the range, and training and inference build C
+with the same :func:`condition_input`). Opt-in variant (``condition_mask=True``): a 4th channel,
+the validity mask (1 measured, 0 missing), which tells a missing pixel from a measured depth that
+normalises to 0; its ``conv_in`` weights start at zero, so at init it is the paper's D_C.
 
 F is E's layout with the down-sampling moved one block later, so that its 5 outputs match, in
 resolution and width, the 5 fusion points of D (SD2 widths; H = image height):
@@ -40,11 +42,15 @@ from .configs import VAEConfig
 from .layers import Downsample2D, Dtype, conv
 from .vae import Decoder, DownEncoderBlock2D, VAEMidBlock
 
-CONDITION_CHANNELS = 4  # C repeated x3 + validity mask
+
+
+def condition_channels(condition_mask: bool) -> int:
+    """3 (C replicated, the paper) or 4 (C replicated + validity mask)."""
+    return 4 if condition_mask else 3
 
 
 class ConditionEncoder(nn.Module):
-    """F: condition ``[B, H, W, 4]`` -> 5 feature maps, ordered by fusion level 0..n_blocks."""
+    """F: condition ``[B, H, W, 3 or 4]`` -> 5 feature maps, ordered by fusion level 0..n_blocks."""
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
@@ -70,7 +76,8 @@ class ConditionEncoder(nn.Module):
 
 
 class ConditionalDecoder(nn.Module):
-    """D_C: unscaled latent ``[B, h, w, 4]`` + condition ``[B, 8h, 8w, 4]`` -> image ``[B, 8h, 8w, 3]``.
+    """D_C: unscaled latent ``[B, h, w, 4]`` + condition ``[B, 8h, 8w, 3]`` (``[..., 4]`` with
+    ``condition_mask``) -> image ``[B, 8h, 8w, 3]``.
 
     Includes the VAE's ``post_quant_conv``, so it replaces ``AutoencoderKL.decode``.
     """
@@ -78,6 +85,7 @@ class ConditionalDecoder(nn.Module):
     config: VAEConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    condition_mask: bool = False
 
     @nn.compact
     def __call__(self, z: jax.Array, cond: jax.Array) -> jax.Array:
@@ -85,7 +93,7 @@ class ConditionalDecoder(nn.Module):
         if z.ndim != 4 or z.shape[-1] != cfg.latent_channels:
             raise ValueError(f"latent must be [B, h, w, {cfg.latent_channels}], got {tuple(z.shape)}")
         factor = 2 ** (len(cfg.block_out_channels) - 1)
-        want = (z.shape[0], z.shape[1] * factor, z.shape[2] * factor, CONDITION_CHANNELS)
+        want = (z.shape[0], z.shape[1] * factor, z.shape[2] * factor, condition_channels(self.condition_mask))
         if tuple(cond.shape) != want:
             raise ValueError(f"condition must be {list(want)} for a latent of shape {tuple(z.shape)}, "
                              f"got {tuple(cond.shape)}")
@@ -113,24 +121,55 @@ class _Fuser:
         return x + self.fusion(jnp.concatenate([x, self.feature.astype(x.dtype)], axis=-1))
 
 
-def condition_input(normalised: jax.Array, valid: jax.Array) -> jax.Array:
-    """``[B, H, W]`` normalised sparse depth and validity -> D_C's condition ``[B, H, W, 4]``."""
+def condition_input(normalised: jax.Array, valid: jax.Array, condition_mask: bool = False) -> jax.Array:
+    """``[B, H, W]`` normalised sparse depth and validity -> D_C's condition ``[B, H, W, 3]``
+    (C replicated, 0 where missing), or ``[B, H, W, 4]`` with the mask channel."""
     valid = valid.astype(normalised.dtype)
     c = normalised * valid
-    return jnp.stack([c, c, c, valid], axis=-1)
+    return jnp.stack([c, c, c, valid] if condition_mask else [c, c, c], axis=-1)
 
 
-def conditional_decoder_from_vae(vae_params: Mapping, config: VAEConfig) -> dict:
+def conditional_decoder_shapes(config: VAEConfig, condition_mask: bool = False) -> dict:
+    """D_C's params tree as ``jax.ShapeDtypeStruct`` leaves (nothing allocated)."""
+    dc = ConditionalDecoder(config, condition_mask=condition_mask)
+    f = 2 ** (len(config.block_out_channels) - 1)
+    z = jnp.zeros((1, 2, 2, config.latent_channels))
+    c = jnp.zeros((1, 2 * f, 2 * f, condition_channels(condition_mask)))
+    return jax.eval_shape(lambda: dc.init(jax.random.PRNGKey(0), z, c))["params"]
+
+
+def has_condition_mask(dc_params: Mapping) -> bool:
+    """Whether D_C params take the 4-channel condition (F's ``conv_in`` has 4 input channels)."""
+    return int(np.shape(dc_params["condition_encoder"]["conv_in"]["kernel"])[2]) == 4
+
+
+def with_condition_mask(dc_params: Mapping, condition_mask: bool) -> dict:
+    """D_C params for the other condition variant, computing exactly the same function: adds
+    the mask channel with zero ``conv_in`` weights, or drops it when its weights are all zero
+    (a trained mask channel cannot be dropped: ``ValueError``)."""
+    if has_condition_mask(dc_params) == condition_mask:
+        return dict(dc_params)
+    conv_in = dict(dc_params["condition_encoder"]["conv_in"])
+    k = np.asarray(conv_in["kernel"], np.float32)
+    if condition_mask:
+        k = np.concatenate([k, np.zeros(k.shape[:2] + (1, k.shape[3]), np.float32)], axis=2)
+    else:
+        if np.any(k[:, :, 3]):
+            raise ValueError("this conditional decoder has trained validity-mask weights: it cannot be used "
+                             "without the mask channel (condition_mask=true)")
+        k = k[:, :, :3]
+    return {**dc_params, "condition_encoder": {**dc_params["condition_encoder"],
+                                               "conv_in": {**conv_in, "kernel": k}}}
+
+
+def conditional_decoder_from_vae(vae_params: Mapping, config: VAEConfig, condition_mask: bool = False) -> dict:
     """D_C params initialised from a VAE's params (``AutoencoderKL`` tree): D from the decoder,
-    F from the encoder (see the module docstring for the block mapping), mask channel and
-    fusion convs zero. Arrays are copied (numpy)."""
+    F from the encoder (see the module docstring for the block mapping; F's ``conv_in`` is E's),
+    the mask channel (if any) and the fusion convs zero. Arrays are copied (numpy)."""
     copy = lambda tree: jax.tree_util.tree_map(lambda a: np.array(a, np.float32), dict(tree))
     enc = vae_params["encoder"]
     n = len(config.block_out_channels)
-    f: dict = {}
-    k = np.asarray(enc["conv_in"]["kernel"], np.float32)  # [3, 3, 3, C0]
-    f["conv_in"] = {"kernel": np.concatenate([k, np.zeros(k.shape[:2] + (1, k.shape[3]), np.float32)], axis=2),
-                    "bias": np.array(enc["conv_in"]["bias"], np.float32)}
+    f: dict = {"conv_in": copy(enc["conv_in"])}
     for i in range(n):
         block = {name: copy(p) for name, p in enc[f"down_blocks.{i}"].items() if name.startswith("resnets.")}
         f[f"down_blocks.{i}"] = block
@@ -150,4 +189,4 @@ def conditional_decoder_from_vae(vae_params: Mapping, config: VAEConfig) -> dict
     fusion_widths = [widths[0]] + widths  # level 0 (mid) then each up block
     for level, c in enumerate(fusion_widths):
         out[f"fusion.{level}"] = {"kernel": np.zeros((1, 1, 2 * c, c), np.float32), "bias": np.zeros((c,), np.float32)}
-    return out
+    return with_condition_mask(out, True) if condition_mask else out

@@ -1,7 +1,7 @@
 """Marigold-SSD inference: RGB + sparse depth -> dense metric depth in one jitted forward pass.
 
 Pure, jittable pieces:
-- :meth:`SSDModel.relative_depth` ``(params, rgb [B,H,W,3] in [-1,1], cond [B,H,W,4]) -> [B,H,W]``
+- :meth:`SSDModel.relative_depth` ``(params, rgb [B,H,W,3] in [-1,1], cond [B,H,W,3|4]) -> [B,H,W]``
   in [-1, 1]: ``m = E(rgb) * s``; UNet on ``concat(m, 0)`` at t = 999 with the empty-prompt
   embedding; ``x0 = sqrt(abar) x_t - sqrt(1 - abar) v``; ``D_C(x0 / s, cond)``; channel mean; clip.
 - :meth:`SSDModel.predict` adds the condition normalisation, the resize back to the input
@@ -52,9 +52,13 @@ class SSDModel:
         self.dtype = jnp.dtype(dtype)
         self.vae = AutoencoderKL(config.vae, self.dtype)
         self.unet = UNet2DConditionModel(config.unet, self.dtype, remat)
-        self.decoder = ConditionalDecoder(config.vae, self.dtype, remat)
+        self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask)
         self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
         self.scaling = config.vae.scaling_factor
+
+    def condition(self, normalised: jax.Array, valid: jax.Array) -> jax.Array:
+        """``[B, H, W]`` normalised sparse depth + validity -> D_C's condition in the model's variant."""
+        return condition_input(normalised, valid, self.config.condition_mask).astype(self.dtype)
 
     def encode_rgb(self, params: Mapping, rgb: jax.Array) -> jax.Array:
         """``[B, H, W, 3]`` in [-1, 1] -> scaled latent ``[B, H/8, W/8, 4]`` (posterior mean * s)."""
@@ -71,7 +75,7 @@ class SSDModel:
                             self.config.scheduler.prediction_type)
 
     def decode(self, params: Mapping, x0: jax.Array, cond: jax.Array) -> jax.Array:
-        """Scaled depth latent + condition ``[B, H, W, 4]`` -> relative depth ``[B, H, W]`` in [-1, 1]."""
+        """Scaled depth latent + condition ``[B, H, W, 3|4]`` -> relative depth ``[B, H, W]`` in [-1, 1]."""
         img = self.decoder.apply({"params": params["conditional_decoder"]}, x0 / self.scaling, cond)
         return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
 
@@ -89,7 +93,7 @@ class SSDModel:
         in [-1, 1], degenerate [B] bool)``.
         """
         norm, _, _ = normalize_depth(sparse_proc, valid_proc)
-        rel = self.relative_depth(params, rgb, condition_input(norm, valid_proc).astype(self.dtype))
+        rel = self.relative_depth(params, rgb, self.condition(norm, valid_proc))
         if crop is not None:
             rel = rel[:, : crop[0], : crop[1]]
         if rel.shape[1:] != sparse.shape[1:]:

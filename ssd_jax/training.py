@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from .conditional_decoder import condition_input
 from .normalize import normalize_depth
 from .pipeline import SSDModel
 
@@ -24,7 +23,7 @@ def loss_fn(trainable: Mapping, frozen: Mapping, batch: Batch, model: SSDModel):
     depth, valid, sparse = batch["depth"], batch["valid"], batch["sparse"] & batch["valid"]
     target, _, _ = normalize_depth(depth, valid)
     cond_norm, _, _ = normalize_depth(depth, sparse, reference_valid=valid)
-    cond = condition_input(cond_norm, sparse).astype(model.dtype)
+    cond = model.condition(cond_norm, sparse)
     rgb_latent = jax.lax.stop_gradient(model.encode_rgb(frozen, batch["rgb"].astype(model.dtype)))
     params = {**frozen, **trainable}
     pred = model.decode(params, model.denoise(params, rgb_latent), cond)

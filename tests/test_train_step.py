@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from convert import reference_configs as rc
-from convert.pipeline_folder import conditional_decoder_shapes
 from convert.torch_conditional_decoder import TorchConditionalDecoder
 from convert.torch_models import (
     build_diffusers_model,
@@ -20,6 +19,7 @@ from convert.torch_pipeline import TorchSSD
 from convert.torch_training import torch_loss
 from convert.weights import flax_to_torch, torch_to_flax
 from ssd_jax.checkpoint import SSDConfig
+from ssd_jax.conditional_decoder import conditional_decoder_shapes
 from ssd_jax.configs import config_from_dict
 from ssd_jax.modeling import param_shapes
 from ssd_jax.optim import clip_by_global_norm, iter_exponential, make_optimizer

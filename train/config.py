@@ -14,6 +14,8 @@ class TrainConfig:
     # Model: "tiny" random init (demo) or an inference checkpoint to start from (paper).
     model: str = "tiny"
     init: str = ""  # path of a converted ssd-jax checkpoint (python -m convert)
+    # D_C's condition: C replicated to 3 channels (the paper), or true: + a validity-mask channel.
+    condition_mask: bool = False
     # Data
     data: str = "synthetic"  # "synthetic" or "hypersim_vkitti"
     hypersim: str = ""

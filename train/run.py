@@ -13,6 +13,7 @@ command again), ``metrics.jsonl``, ``tb/`` (TensorBoard), ``predictions.png``, `
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import sys
@@ -27,7 +28,7 @@ from jax.sharding import PartitionSpec as P
 
 from ssd_jax import compile_cache, cpu_process
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
-from ssd_jax.conditional_decoder import conditional_decoder_from_vae
+from ssd_jax.conditional_decoder import conditional_decoder_from_vae, has_condition_mask, with_condition_mask
 from ssd_jax.configs import config_from_dict
 from ssd_jax.interpolation import barycentric_interpolate
 from ssd_jax.metrics import mae_rmse
@@ -58,7 +59,9 @@ TINY_UNET = {"_class_name": "UNet2DConditionModel", "attention_head_dim": [2, 4,
 
 
 def build_model(cfg: TrainConfig) -> tuple[dict, SSDConfig]:
-    """Initial inference params and config: tiny random init, or a converted checkpoint."""
+    """Initial inference params and config: tiny random init, or a converted checkpoint. D_C takes
+    ``cfg.condition_mask``'s condition: a checkpoint of the other variant is converted exactly
+    (a zero mask channel added, or an untrained one dropped)."""
     if cfg.model == "tiny":
         vae_cfg, unet_cfg = config_from_dict(TINY_VAE), config_from_dict(TINY_UNET)
         k1, k2, k3 = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
@@ -66,12 +69,20 @@ def build_model(cfg: TrainConfig) -> tuple[dict, SSDConfig]:
         unet = jax.tree_util.tree_map(np.asarray, init_params(unet_cfg, k2))
         emb = np.asarray(jax.random.normal(k3, (77, 32)), np.float32)
         params = {"vae_encoder": {"encoder": vae["encoder"], "quant_conv": vae["quant_conv"]}, "unet": unet,
-                  "conditional_decoder": conditional_decoder_from_vae(vae, vae_cfg), "text_embedding": emb}
-        return params, SSDConfig(vae_cfg, unet_cfg)
+                  "conditional_decoder": conditional_decoder_from_vae(vae, vae_cfg, cfg.condition_mask),
+                  "text_embedding": emb}
+        return params, SSDConfig(vae_cfg, unet_cfg, condition_mask=cfg.condition_mask)
     if not cfg.init:
         raise SystemExit("error: this preset starts from a converted checkpoint: pass --init CKPT "
                          "(python -m convert --src MARIGOLD_E2E_DIR --out CKPT)")
-    return load_checkpoint(cfg.init)
+    params, config = load_checkpoint(cfg.init)
+    if has_condition_mask(params["conditional_decoder"]) != cfg.condition_mask:
+        try:
+            params["conditional_decoder"] = with_condition_mask(params["conditional_decoder"], cfg.condition_mask)
+        except ValueError as e:
+            raise SystemExit(f"error: --init {cfg.init}: {e}") from None
+        log.info("D_C of %s converted to the %s condition", cfg.init, "4-channel" if cfg.condition_mask else "3-channel")
+    return params, dataclasses.replace(config, condition_mask=cfg.condition_mask)
 
 
 def build_datasets(cfg: TrainConfig, workdir: Path):
