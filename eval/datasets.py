@@ -5,7 +5,7 @@ metres, 0 = missing). A missing file or folder raises :class:`RawDataError` nami
 
 | dataset | source (``--src``) | sparse condition |
 | --- | --- | --- |
-| nyu | ``nyu_img_gt.h5`` (``img``, ``gt``) + ``nyu_pred_with_500.h5`` (``hints``) | the stored 500 hints |
+| nyu | ``nyu_img_gt.h5`` (``img``, ``gt``) + ``nyu_pred_with_500.h5`` (``hints``); paper protocol also ``nyu_depth_v2_labeled.mat`` + ``splits.mat`` | the stored 500 hints |
 | scannet | ``sceneXXXX_XX/{color,depth}/`` frames (+ a ``scene/frame`` split list) | 500 points of GT |
 | ibims | ``*.mat`` (``data.rgb/depth/mask_invalid/mask_transp/calib``) | 1000 points of GT |
 | void150/500/1500 | ``void_release/`` with ``void_N/test_*.txt`` lists | the release's sparse maps |
@@ -27,6 +27,7 @@ from ssd_jax.synthetic import render_scene
 
 from .layout import Sample
 from .lidar_filter import filter_lidar_outliers
+from .protocols import NYU_CROP, NYU_HALF, nyu_hints_to_full
 from .sampling import SEED, sparse_from_gt
 
 log = logging.getLogger(__name__)
@@ -73,8 +74,9 @@ def _hw_first(x: np.ndarray, channels: int | None) -> np.ndarray:
 # ------------------------------------------------------------------------------------------
 
 
-def nyu(src: Path) -> Iterator[Sample]:
-    """NYUv2 test set (654 images, 304x228) from the sparsity-agnostic-DC HDF5 bundles."""
+def _nyu_bundle(src: Path) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
+    """``(i, rgb [228, 304, 3] uint8, hints [228, 304], gt [228, 304])`` from the sparsity-agnostic-DC
+    HDF5 bundles, in their order (that of the official test split)."""
     import h5py
 
     img_gt = _need(src / "nyu_img_gt.h5", "NYUv2 RGB+GT bundle")
@@ -90,8 +92,59 @@ def nyu(src: Path) -> Iterator[Sample]:
             rgb = _hw_first(f["img"][i], 3)
             if rgb.dtype != np.uint8:
                 rgb = np.clip(np.round(rgb * (255.0 if rgb.max() <= 1.0 else 1.0)), 0, 255).astype(np.uint8)
-            yield Sample(f"{i:04d}", rgb, _hw_first(g["hints"][i], None).astype(np.float32),
-                         _hw_first(f["gt"][i], None).astype(np.float32), NYU_INTRINSICS)
+            yield (i, rgb, _hw_first(g["hints"][i], None).astype(np.float32),
+                   _hw_first(f["gt"][i], None).astype(np.float32))
+
+
+def nyu(src: Path) -> Iterator[Sample]:
+    """NYUv2 test set (654 images, 304x228) from the sparsity-agnostic-DC HDF5 bundles (Marigold-DC's protocol)."""
+    for i, rgb, hints, gt in _nyu_bundle(src):
+        yield Sample(f"{i:04d}", rgb, hints, gt, NYU_INTRINSICS)
+
+
+NYU_FULL_INTRINSICS = np.array([[518.8579, 0, 325.5824], [0, 519.4696, 253.7362], [0, 0, 1]])
+NYU_MATCH_TOLERANCE = 12.0  # mean |difference| (of 255) between a bundle image and its official image
+
+
+def nyu_crop_of(rgb: np.ndarray) -> np.ndarray:
+    """``[480, 640, 3]`` uint8 -> the 304x228 crop of its 320x240 half (bilinear, antialiased)."""
+    half = np.asarray(Image.fromarray(rgb).resize(NYU_HALF[::-1], Image.BILINEAR))
+    top, left, h, w = NYU_CROP
+    return half[top:top + h, left:left + w]
+
+
+def nyu_official(src: Path) -> Iterator[Sample]:
+    """NYUv2 test set, the paper's protocol: the 654 test images of the official labelled set
+    (``nyu_depth_v2_labeled.mat``, MATLAB v7.3: ``images`` [1449, 3, 640, 480] uint8, ordered by
+    ``splits.mat``'s 1-based ``testNdxs``) at 640x480, the bundles' 500 hints mapped onto that grid
+    (:func:`eval.protocols.nyu_hints_to_full`) and the bundles' 304x228 GT. Each bundle image must
+    match the crop of its official image, else the files are of different releases or orders."""
+    import h5py
+    from scipy.io import loadmat
+
+    labelled = _need(src / "nyu_depth_v2_labeled.mat", "NYUv2 official labelled set")
+    splits = _need(src / "splits.mat", "NYUv2 official splits")
+    try:
+        test = np.asarray(loadmat(splits)["testNdxs"]).reshape(-1).astype(np.int64)
+    except (KeyError, ValueError, OSError) as e:
+        raise RawDataError(f"{splits}: no readable 'testNdxs' ({e})") from None
+    with h5py.File(labelled, "r") as f:
+        if "images" not in f:
+            raise RawDataError(f"{labelled} has no dataset 'images' (it has {sorted(f.keys())})")
+        images = f["images"]
+        if images.ndim != 4 or tuple(images.shape[1:]) != (3, 640, 480):
+            raise RawDataError(f"{labelled}: 'images' is {tuple(images.shape)}, expected [N, 3, 640, 480]")
+        if test.min() < 1 or test.max() > images.shape[0]:
+            raise RawDataError(f"{splits}: testNdxs range {test.min()}..{test.max()} exceeds the {images.shape[0]} images")
+        for i, crop_rgb, hints, gt in _nyu_bundle(src):
+            if i >= len(test):
+                raise RawDataError(f"the bundles hold more images than {splits} lists test indices ({len(test)})")
+            rgb = np.ascontiguousarray(np.transpose(images[test[i] - 1], (2, 1, 0)))  # [480, 640, 3]
+            diff = float(np.abs(nyu_crop_of(rgb).astype(np.float32) - crop_rgb.astype(np.float32)).mean())
+            if diff > NYU_MATCH_TOLERANCE:
+                raise RawDataError(f"bundle image {i} does not match official test image {test[i]} of {labelled} "
+                                   f"(mean difference {diff:.1f} of 255): not the same release or order")
+            yield Sample(f"{i:04d}", rgb, nyu_hints_to_full(hints), gt, NYU_FULL_INTRINSICS)
 
 
 def _scannet_frames(src: Path, split: Path | None) -> list[tuple[str, str]]:
@@ -110,21 +163,35 @@ def _scannet_frames(src: Path, split: Path | None) -> list[tuple[str, str]]:
     return frames
 
 
+def _frame_file(folder: Path, frame: str, suffixes: tuple[str, ...], what: str) -> Path:
+    """``folder/<frame><suffix>``, the frame named as listed or in the other style: ScanNet's
+    exporter writes ``343.png``, Marigold-DC's copy ``0343.png``."""
+    names = [frame]
+    if frame.isdigit():
+        names += [str(int(frame)), f"{int(frame):04d}"]
+    for name in dict.fromkeys(names):
+        for ext in suffixes:
+            if (folder / f"{name}{ext}").is_file():
+                return folder / f"{name}{ext}"
+    raise RawDataError(f"{what} not found: {folder / (frame + suffixes[0])} (nor as {', '.join(dict.fromkeys(names[1:])) or '-'})")
+
+
 def scannet(src: Path, split: Path | None = None, num_points: int = 500) -> Iterator[Sample]:
-    """ScanNet frames: colour resized to 640x480 (bilinear, antialiased), depth uint16 mm."""
+    """ScanNet frames: colour resized to 640x480 with Lanczos (Marigold-DC's script), depth
+    uint16 mm at 640x480; frames named ``343`` or ``0343`` alike."""
     for scene, frame in _scannet_frames(src, split):
         base = src / scene
-        colour = next((base / "color" / f"{frame}{ext}" for ext in (".jpg", ".png") if (base / "color" / f"{frame}{ext}").is_file()),
-                      base / "color" / f"{frame}.jpg")
-        rgb_img = Image.open(_need(colour, "ScanNet colour frame")).convert("RGB")
+        rgb_img = Image.open(_frame_file(base / "color", frame, (".jpg", ".png"), "ScanNet colour frame")).convert("RGB")
         if rgb_img.size != SCANNET_SIZE:
-            rgb_img = rgb_img.resize(SCANNET_SIZE, Image.BILINEAR)
-        gt = read_png_depth(base / "depth" / f"{frame}.png", 1000.0)
+            rgb_img = rgb_img.resize(SCANNET_SIZE, Image.LANCZOS)
+        depth_file = _frame_file(base / "depth", frame, (".png",), "ScanNet depth frame")
+        gt = read_png_depth(depth_file, 1000.0)
         if gt.shape[::-1] != SCANNET_SIZE:
-            raise RawDataError(f"{base / 'depth' / frame}.png is {gt.shape[1]}x{gt.shape[0]}, expected 640x480")
+            raise RawDataError(f"{depth_file} is {gt.shape[1]}x{gt.shape[0]}, expected 640x480")
         k_file = base / "intrinsic" / "intrinsic_depth.txt"
         k = np.loadtxt(k_file)[:3, :3] if k_file.is_file() else None
-        yield Sample(f"{scene}_{frame}", np.asarray(rgb_img), sparse_from_gt(gt, num_points, SEED), gt, k)
+        name = str(int(frame)) if frame.isdigit() else frame
+        yield Sample(f"{scene}_{name}", np.asarray(rgb_img), sparse_from_gt(gt, num_points, SEED), gt, k)
 
 
 def ibims(src: Path, num_points: int = 1000) -> Iterator[Sample]:

@@ -1,9 +1,10 @@
 """The common evaluation layout that ``eval.prepare`` writes and ``eval.run`` reads.
 
-    DIR/meta.json            {"dataset", "processing_resolution", "count", ...}
+    DIR/meta.json            {"dataset", "protocol" (eval.protocols), "processing_resolution", "count", ...}
     DIR/rgb/<name>.png       uint8 RGB
     DIR/sparse/<name>.npy    [H, W] float32 metres, 0 = missing (the benchmark's condition)
-    DIR/gt/<name>.npy        [H, W] float32 metres, 0 = missing
+    DIR/gt/<name>.npy        [H, W] float32 metres, 0 = missing; [h, w] where the protocol scores on
+                             another grid (NYUv2, paper protocol: 228x304 for 480x640 images)
     DIR/intrinsics/<name>.txt  optional 3x3 camera matrix
 """
 
@@ -16,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from .protocols import Protocol, ProtocolError
 
 
 class LayoutError(ValueError):
@@ -42,22 +45,25 @@ def _atomic(path: Path, write) -> None:
 class LayoutWriter:
     """Writes samples one by one; ``close()`` writes ``meta.json`` (its presence marks a complete set)."""
 
-    def __init__(self, root: str | Path, dataset: str, processing_resolution: int, **meta):
+    def __init__(self, root: str | Path, dataset: str, protocol: Protocol, **meta):
         self.root = Path(root)
+        self.protocol = protocol
         if (self.root / "meta.json").exists():
             raise LayoutError(f"{self.root} already holds a prepared dataset (meta.json): choose another --out "
                               "or remove it first")
         for sub in ("rgb", "sparse", "gt", "intrinsics"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
-        self.meta = {"dataset": dataset, "processing_resolution": processing_resolution, **meta}
+        self.meta = {"dataset": dataset, "protocol": protocol.to_dict(),
+                     "processing_resolution": protocol.processing_resolution, **meta}
         self.count = 0
         self.points: list[int] = []
 
     def write(self, s: Sample) -> None:
-        h, w = s.gt.shape
-        if s.rgb.shape != (h, w, 3) or s.rgb.dtype != np.uint8 or s.sparse.shape != (h, w):
+        h, w = s.sparse.shape
+        gt_hw = self.protocol.gt_size((h, w))
+        if s.rgb.shape != (h, w, 3) or s.rgb.dtype != np.uint8 or s.gt.shape != gt_hw:
             raise LayoutError(f"sample {s.name}: rgb {s.rgb.shape} {s.rgb.dtype}, sparse {s.sparse.shape} and "
-                              f"gt {s.gt.shape} do not agree (need [H, W, 3] uint8, [H, W], [H, W])")
+                              f"gt {s.gt.shape} do not agree (need [H, W, 3] uint8, [H, W], {list(gt_hw)})")
         _atomic(self.root / "rgb" / f"{s.name}.png", lambda f: Image.fromarray(s.rgb).save(f, format="PNG"))
         for sub, arr in (("sparse", s.sparse), ("gt", s.gt)):
             arr = np.where(np.isfinite(arr) & (arr > 0), arr, 0).astype(np.float32)
@@ -85,6 +91,10 @@ class EvalSet:
             raise LayoutError(f"{self.root} is not a prepared evaluation folder (no meta.json): "
                               "run python -m eval.prepare first")
         self.meta = json.loads(meta.read_text())
+        try:
+            self.protocol = Protocol.from_meta(self.meta)
+        except ProtocolError as e:
+            raise LayoutError(f"{meta}: {e}") from None
         self.names = sorted(p.stem for p in (self.root / "rgb").glob("*.png"))
         if not self.names:
             raise LayoutError(f"{self.root / 'rgb'} holds no images")
@@ -104,7 +114,8 @@ class EvalSet:
         rgb = np.asarray(Image.open(self.root / "rgb" / f"{name}.png").convert("RGB"))
         sparse = np.load(self.root / "sparse" / f"{name}.npy").astype(np.float32)
         gt = np.load(self.root / "gt" / f"{name}.npy").astype(np.float32)
-        if sparse.shape != rgb.shape[:2] or gt.shape != rgb.shape[:2]:
-            raise LayoutError(f"{name}: rgb {rgb.shape[:2]}, sparse {sparse.shape}, gt {gt.shape} differ in size")
+        if sparse.shape != rgb.shape[:2] or gt.shape != self.protocol.gt_size(rgb.shape[:2]):
+            raise LayoutError(f"{name}: rgb {rgb.shape[:2]}, sparse {sparse.shape}, gt {gt.shape} do not agree "
+                              f"(the {self.protocol.name} protocol scores at {self.protocol.gt_size(rgb.shape[:2])})")
         k = self.root / "intrinsics" / f"{name}.txt"
         return Sample(name, rgb, sparse, gt, np.loadtxt(k) if k.is_file() else None)

@@ -17,14 +17,19 @@ class Interpolation:
 
 
 class SSD:
-    """Marigold-SSD from an inference checkpoint (``python -m convert`` or ``train.run``'s export)."""
+    """Marigold-SSD from an inference checkpoint (``python -m convert`` or ``train.run``'s export);
+    ``method="e2e-ls"``: its single-step baseline, the plain VAE decoder + least squares (a freshly
+    converted Marigold-E2E checkpoint only). ``processing_hw``: an explicit (H, W) processing size."""
 
-    def __init__(self, checkpoint: str | Path, dtype: str = "float32", processing_resolution: int = 768):
+    def __init__(self, checkpoint: str | Path, dtype: str = "float32", processing_resolution: int = 768,
+                 processing_hw: tuple[int, int] | None = None, method: str = "ssd"):
         from ssd_jax import compile_cache
         from ssd_jax.pipeline import Pipeline
 
         compile_cache.enable()
-        self.pipeline = Pipeline.from_checkpoint(checkpoint, dtype=dtype, processing_resolution=processing_resolution)
+        self.pipeline = Pipeline.from_checkpoint(checkpoint, dtype=dtype, processing_resolution=processing_resolution,
+                                                 method=method)
+        self.processing_hw = processing_hw
 
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
-        return self.pipeline(rgb, sparse)
+        return self.pipeline(rgb, sparse, processing_hw=self.processing_hw)

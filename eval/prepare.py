@@ -4,10 +4,12 @@
     python -m eval.prepare --dataset scannet --src scans/ --split marigold_dc_scannet.txt --out data/scannet
     python -m eval.prepare --dataset void1500 --src void_release/ --out data/void1500
     python -m eval.prepare --dataset synthetic --out data/synthetic [--count 16]
+    python -m eval.prepare --dataset nyu --protocol marigold-dc --src RAW --out data/nyu_dc
 
 Datasets: nyu, scannet, ibims, void150, void500, void1500, kitti, ddad, synthetic (see
-``eval/datasets.py`` for what each reads). ``meta.json`` records the protocol's processing
-resolution (NYUv2 and DDAD at 768; the others at their native resolution), which ``eval.run`` uses.
+``eval/datasets.py`` for what each reads). ``--protocol`` (``eval/protocols.py``): ``paper``
+(default, Marigold-SSD's Sec. 4) or ``marigold-dc``; ``meta.json`` records it (processing size,
+where the prediction is scored), and ``eval.run`` follows it.
 """
 
 from __future__ import annotations
@@ -21,19 +23,11 @@ from tqdm import tqdm
 
 from . import datasets
 from .layout import LayoutError, LayoutWriter
+from .protocols import DEFAULT, PROTOCOLS, TABLE, protocol_for
 
-# dataset -> (processing resolution, expected count in the full release or None, description)
-PROTOCOL = {
-    "nyu": (768, 654, "NYUv2 test, 304x228, 500 stored hints (sparsity-agnostic-DC bundles)"),
-    "scannet": (0, 745, "ScanNet, Marigold-DC split, 640x480, 500 points of GT (seed 2024)"),
-    "ibims": (0, 100, "iBims-1 core, 640x480, 1000 points of GT (seed 2024)"),
-    "void150": (0, 800, "VOID test, 640x480, 150-point sparse maps of the release"),
-    "void500": (0, 800, "VOID test, 640x480, 500-point sparse maps of the release"),
-    "void1500": (0, 800, "VOID test, 640x480, 1500-point sparse maps of the release"),
-    "kitti": (0, 1000, "KITTI-DC val_selection_cropped, 1216x352, velodyne_raw filtered (7x7, 1.5 m)"),
-    "ddad": (768, 3950, "DDAD val (VPP4DC pregenerated), 1936x1216, hints filtered (7x7, 1.5 m)"),
-    "synthetic": (0, None, "ray-cast synthetic rooms and streets, 500 points of GT (seed 2024)"),
-}
+# The number of images in each full release (None: any), for the closing line's check.
+EXPECTED_COUNT = {"nyu": 654, "scannet": 745, "ibims": 100, "void150": 800, "void500": 800, "void1500": 800,
+                  "kitti": 1000, "ddad": 3950, "synthetic": None}
 
 
 def samples(name: str, src: Path | None, args):
@@ -45,7 +39,7 @@ def samples(name: str, src: Path | None, args):
     if not src.exists():
         raise SystemExit(f"error: --src {src} does not exist")
     if name == "nyu":
-        return datasets.nyu(src)
+        return datasets.nyu_official(src) if args.protocol == "paper" else datasets.nyu(src)
     if name == "scannet":
         return datasets.scannet(src, args.split, args.num_points or 500)
     if name == "ibims":
@@ -59,7 +53,10 @@ def samples(name: str, src: Path | None, args):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.prepare", description=__doc__.split("\n")[0])
-    ap.add_argument("--dataset", required=True, choices=sorted(PROTOCOL))
+    ap.add_argument("--dataset", required=True, choices=sorted(TABLE))
+    ap.add_argument("--protocol", default=DEFAULT, choices=PROTOCOLS,
+                    help="paper: Marigold-SSD's (NYUv2 needs nyu_depth_v2_labeled.mat + splits.mat beside the "
+                         "bundles; DDAD processed at 768x480); marigold-dc: Marigold-DC's scripts (default: %(default)s)")
     ap.add_argument("--src", type=Path, help="the dataset's release as downloaded (not needed for synthetic)")
     ap.add_argument("--out", type=Path, required=True, help="new folder for the common layout")
     ap.add_argument("--split", type=Path, help="ScanNet: the frame list (lines 'sceneXXXX_XX/frame')")
@@ -69,9 +66,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
-    resolution, expected, description = PROTOCOL[args.dataset]
+    protocol, expected = protocol_for(args.dataset, args.protocol), EXPECTED_COUNT[args.dataset]
     try:
-        writer = LayoutWriter(args.out, args.dataset, resolution, description=description,
+        writer = LayoutWriter(args.out, args.dataset, protocol, description=protocol.description,
                               source=str(args.src) if args.src else None)
         for s in tqdm(samples(args.dataset, args.src, args), desc=f"prepare {args.dataset}", unit="img"):
             writer.write(s)
@@ -82,7 +79,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     note = "" if expected is None or meta["count"] == expected else f" (the full release has {expected})"
-    print(f"{args.dataset}: {meta['count']} images{note} -> {args.out}; sparse points per image "
+    print(f"{args.dataset} ({protocol.name} protocol): {meta['count']} images{note} -> {args.out}; sparse points per image "
           f"min {meta['sparse_points']['min']}, median {meta['sparse_points']['median']:g}, max {meta['sparse_points']['max']}")
     return 0
 

@@ -1,20 +1,90 @@
-"""Compare methods and checkpoints across several ``eval.run`` output folders.
+"""Compare methods and checkpoints across several ``eval.run`` output folders, and with the paper.
 
     python -m eval.report results/nyu_ssd results/nyu_interp results/kitti_ssd ... --out report/
+    python -m eval.report results/* --out report/ --paper-row ssd:ckpt_low=ssd-low-density
 
 Writes ``report.md`` (the paper's Table 2 layout: a row per method, MAE / RMSE per dataset, from
-each run's prepared sparse condition; then a table per sparsity sweep) and, for every dataset
-with a sweep, ``sweep_<dataset>.png`` with one curve per method.
+each run's prepared sparse condition; then the reproduction table: each measured row beside the
+paper's figures, ``eval/paper_results.json``, with the difference; then a table per sparsity
+sweep) and, for every dataset with a sweep, ``sweep_<dataset>.png`` with one curve per method.
+
+A run is compared with the paper's row of its algorithm (``ssd``, ``e2e-ls``, ``interpolation``);
+``--paper-row NAME=KEY`` picks another for the run named NAME (e.g. ``ssd-low-density`` for a model
+trained with ``--config paper_low_density``). The paper's figures are for its protocol: a run
+prepared with another (``--protocol marigold-dc``) is marked.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
 from .results import DATASET_TITLES, STORED, sweep_curve, sweep_plot, table2
+
+PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
+
+
+def load_paper_results(path: Path = PAPER_RESULTS) -> dict:
+    """The paper's Table 2 as data: ``{"datasets": [...], "methods": {key: {"label", "results": {dataset: [MAE, RMSE]}}}}``."""
+    return json.loads(path.read_text())
+
+
+def _cell(x: float) -> str:
+    return "" if x is None or not math.isfinite(x) else f"{x:.3f}"
+
+
+def _delta(measured: float, paper: float | None) -> str:
+    if paper is None or not math.isfinite(measured):
+        return ""
+    return f"{measured - paper:+.3f}"
+
+
+def reproduction_table(summaries: list[dict], paper: dict, rows: dict[str, str] | None = None) -> str:
+    """Each measured method beside the paper's row: per dataset, MAE and RMSE measured / paper /
+    difference (measured - paper), and the plain average over the paper's datasets when a method
+    has all of them. ``rows``: run name -> paper key (default: the run's algorithm)."""
+    rows = rows or {}
+    by_method: dict[str, dict] = {}
+    for s in summaries:
+        if STORED not in s["settings"]:
+            continue
+        key = rows.get(s["method"], s.get("algorithm") or ("interpolation" if s["method"] == "interpolation" else "ssd"))
+        entry = by_method.setdefault(s["method"], {"key": key, "cells": {}})
+        protocol = (s.get("protocol") or {}).get("name", "marigold-dc")
+        entry["cells"][s["dataset"]] = (s["settings"][STORED], protocol)
+    if not by_method:
+        return ""
+    datasets = paper["datasets"]
+    lines = ["## Reproduction: measured against the paper (Table 2)\n",
+             "MAE / RMSE in metres; difference = measured - paper. `*`: evaluated with another protocol "
+             "than the paper's.\n",
+             "| Method (paper row) | Dataset | MAE | paper | diff | RMSE | paper | diff |",
+             "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for method, entry in by_method.items():
+        ref = paper["methods"].get(entry["key"], {}).get("results", {})
+        label = f"{method} ({entry['key']})" if entry["key"] in paper["methods"] else f"{method} (no paper row)"
+        maes, rmses = [], []
+        for d in [*datasets, *sorted(set(entry["cells"]) - set(datasets))]:
+            if d not in entry["cells"]:
+                continue
+            summary, protocol = entry["cells"][d]
+            p_mae, p_rmse = ref.get(d, (None, None))
+            title = DATASET_TITLES.get(d, d) + ("*" if protocol != paper.get("protocol", "paper") else "")
+            lines.append(f"| {label} | {title} | {_cell(summary['mae'])} | {_cell(p_mae)} | "
+                         f"{_delta(summary['mae'], p_mae)} | {_cell(summary['rmse'])} | {_cell(p_rmse)} | "
+                         f"{_delta(summary['rmse'], p_rmse)} |")
+            if d in datasets:
+                maes.append(summary["mae"])
+                rmses.append(summary["rmse"])
+        if len(maes) == len(datasets) and "average" in ref:
+            mae, rmse = sum(maes) / len(maes), sum(rmses) / len(rmses)
+            lines.append(f"| {label} | Average | {_cell(mae)} | {_cell(ref['average'][0])} | "
+                         f"{_delta(mae, ref['average'][0])} | {_cell(rmse)} | {_cell(ref['average'][1])} | "
+                         f"{_delta(rmse, ref['average'][1])} |")
+    return "\n".join(lines) + "\n"
 
 
 def load_summaries(folders: list[Path]) -> list[dict]:
@@ -30,13 +100,14 @@ def load_summaries(folders: list[Path]) -> list[dict]:
     return out
 
 
-def build_report(summaries: list[dict], out: Path) -> str:
+def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | None = None) -> str:
     out.mkdir(parents=True, exist_ok=True)
     main_entries = [{"method": s["method"], "dataset": s["dataset"], "summary": s["settings"][STORED], "label": ""}
                     for s in summaries if STORED in s["settings"]]
     parts = ["# Depth completion results\n", "MAE / RMSE in metres over gt > 0, averaged over images.\n"]
     if main_entries:
-        parts += ["## Benchmarks (prepared sparse condition)\n", table2(main_entries)]
+        parts += ["## Benchmarks (prepared sparse condition)\n", table2(main_entries),
+                  reproduction_table(summaries, load_paper_results(), paper_rows)]
     by_dataset: dict[str, dict] = {}
     for s in summaries:
         curve = sweep_curve(s)
@@ -61,8 +132,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.report", description=__doc__.split("\n")[0])
     ap.add_argument("folders", nargs="+", type=Path, help="eval.run --out folders")
     ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--paper-row", action="append", default=[], metavar="NAME=KEY",
+                    help="compare the run named NAME with the paper's row KEY (keys: see eval/paper_results.json, "
+                         "e.g. ssd-low-density); repeatable")
     args = ap.parse_args(argv)
-    print(build_report(load_summaries(args.folders), args.out))
+    paper = load_paper_results()
+    rows = {}
+    for item in args.paper_row:
+        name, sep, key = item.rpartition("=")
+        if not sep or not name:
+            ap.error(f"--paper-row takes NAME=KEY, got {item!r}")
+        if key not in paper["methods"]:
+            ap.error(f"--paper-row: no paper row {key!r} (rows: {', '.join(paper['methods'])})")
+        rows[name] = key
+    print(build_report(load_summaries(args.folders), args.out, rows))
     return 0
 
 

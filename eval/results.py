@@ -74,6 +74,9 @@ def summarize(rows: list[dict]) -> dict:
             "rmse": float(np.mean([r["rmse"] for r in ok])) if ok else float("nan"),
             "pooled_mae": sum(r["mae"] * r["n_pixels"] for r in ok) / n_pix if n_pix else float("nan"),
             "pooled_rmse": math.sqrt(sum(r["rmse"] ** 2 * r["n_pixels"] for r in ok) / n_pix) if n_pix else float("nan"),
+            # The paper's runtime (Table 3) is the mean time per image; the first call, which compiles,
+            # is reported apart.
+            "latency_mean_s": float(np.mean(lat[1:] if len(lat) > 1 else lat)) if lat else float("nan"),
             "latency_median_s": float(np.median(lat[1:] if len(lat) > 1 else lat)) if lat else float("nan"),
             "latency_first_s": lat[0] if lat else float("nan"),
         }

@@ -1,12 +1,18 @@
-"""Evaluate a checkpoint or the interpolation baseline on a prepared benchmark folder.
+"""Evaluate a checkpoint or a baseline on a prepared benchmark folder.
 
     python -m eval.run --data data/nyu --checkpoint ckpt/ --out results/nyu_ssd
+    python -m eval.run --data data/nyu --method e2e-ls --checkpoint e2e_ckpt/ --out results/nyu_e2e_ls
     python -m eval.run --data data/nyu --method interpolation --out results/nyu_interp
     python -m eval.run --data data/kitti --checkpoint ckpt/ --out results/kitti_sweep --num-points 100,500,5000
 
-Metrics are per-image MAE and RMSE in metres over ``gt > 0`` at the prepared (GT) resolution,
-averaged over images, plus the figures pooled over all pixels. The processing resolution comes
-from the folder's ``meta.json`` (the protocol's) unless ``--processing-resolution`` is given.
+Methods: ``ssd`` (Marigold-SSD, the default with ``--checkpoint``), ``e2e-ls`` (Marigold-E2E +
+least squares: the plain VAE decoder of a freshly converted Marigold-E2E checkpoint, no
+condition) and ``interpolation`` (barycentric, no checkpoint). Metrics are per-image MAE and RMSE
+in metres over ``gt > 0`` on the GT grid, averaged over images, plus the figures pooled over all
+pixels. The folder's protocol (``meta.json``, ``eval/protocols.py``) sets the processing size and
+where the prediction is scored (NYUv2, paper protocol: downscaled and cropped to 304x228);
+``--processing-resolution`` overrides the processing size. Time per image: the mean over the
+images after the first call, which compiles and is reported apart.
 ``--num-points`` re-samples the condition from valid GT at each count (seed 2024) instead of using
 the prepared sparse maps. Writes into ``--out``: ``results.csv`` (one row per image and setting,
 appended as it goes: running the same command again resumes), ``summary.json``, ``table.md``
@@ -30,6 +36,7 @@ from ssd_jax.metrics import mae_rmse
 
 from .layout import EvalSet, LayoutError
 from .methods import SSD, Interpolation
+from .protocols import Protocol
 from .results import (
     STORED,
     RowWriter,
@@ -57,8 +64,9 @@ def parse_points(text: str | None) -> list[str]:
     return [str(k) for k in dict.fromkeys(counts)]
 
 
-def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray) -> dict:
-    """One prediction and its metrics; a prediction that fails is recorded (NaN + the reason)."""
+def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, protocol: Protocol | None = None) -> dict:
+    """One prediction, mapped onto the GT grid by the protocol, and its metrics; a prediction that
+    fails is recorded (NaN + the reason). The latency is the method's call alone."""
     t0 = time.perf_counter()
     try:
         pred = np.asarray(method(rgb, sparse))
@@ -66,6 +74,8 @@ def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray) ->
     except ValueError as e:  # e.g. ssd_jax.pipeline.InputError: too few points
         pred, error = None, f"{type(e).__name__}: {e}"
     latency = time.perf_counter() - t0
+    if pred is not None and protocol is not None:
+        pred = protocol.to_gt_grid(pred)
     if pred is None:
         mae, rmse, n = float("nan"), float("nan"), int((gt > 0).sum())
     else:
@@ -77,12 +87,13 @@ def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray) ->
     return {"mae": mae, "rmse": rmse, "n_pixels": n, "latency_s": latency, "error": error}
 
 
-def run_config(args, evalset: EvalSet, method_name: str, resolution: int) -> dict:
+def run_config(args, evalset: EvalSet, method_name: str, resolution: int, processing_hw) -> dict:
     """What identifies a run: resuming with a different one would mix results."""
     return {"data": str(Path(args.data).resolve()), "dataset": evalset.dataset, "method": method_name,
-            "checkpoint": str(Path(args.checkpoint).resolve()) if args.checkpoint else None,
+            "algorithm": args.method, "checkpoint": str(Path(args.checkpoint).resolve()) if args.checkpoint else None,
             "dtype": args.dtype if args.checkpoint else None, "processing_resolution": resolution,
-            "seed": SEED}
+            "processing_size": list(processing_hw) if processing_hw else None,
+            "protocol": evalset.protocol.to_dict(), "seed": SEED}
 
 
 def write_outputs(out: Path, config: dict, rows: list[dict], total: int) -> dict:
@@ -102,15 +113,17 @@ def write_outputs(out: Path, config: dict, rows: list[dict], total: int) -> dict
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.run", description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, type=Path, help="a folder written by python -m eval.prepare")
-    which = ap.add_mutually_exclusive_group(required=True)
-    which.add_argument("--checkpoint", type=Path, help="an inference checkpoint (Marigold-SSD)")
-    which.add_argument("--method", choices=["interpolation"], help="a baseline instead of a checkpoint")
+    ap.add_argument("--checkpoint", type=Path, help="an inference checkpoint (for ssd and e2e-ls)")
+    ap.add_argument("--method", choices=["ssd", "e2e-ls", "interpolation"], default="ssd",
+                    help="ssd: Marigold-SSD; e2e-ls: Marigold-E2E + least squares (the plain VAE decoder of a "
+                         "freshly converted checkpoint); interpolation: barycentric, no checkpoint (default: %(default)s)")
     ap.add_argument("--out", required=True, type=Path)
-    ap.add_argument("--processing-resolution", type=int, help="longer side in pixels, 0 = native (default: the protocol's)")
+    ap.add_argument("--processing-resolution", type=int,
+                    help="longer side in pixels, 0 = native (default: the protocol's, in the folder's meta.json)")
     ap.add_argument("--num-points", help="sparsity sweep: comma-separated point counts, e.g. 100,500,5000")
     ap.add_argument("--limit", type=int, help="only the first M images (sorted by name)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype of the checkpoint")
-    ap.add_argument("--name", help="method name in the tables (default: ssd:<checkpoint folder> or the baseline's)")
+    ap.add_argument("--name", help="method name in the tables (default: <method>:<checkpoint folder>, or interpolation)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
@@ -120,12 +133,21 @@ def main(argv=None) -> int:
     except LayoutError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.checkpoint is not None and not args.checkpoint.exists():
+    if args.method == "interpolation":
+        if args.checkpoint is not None:
+            ap.error("--method interpolation takes no --checkpoint")
+    elif args.checkpoint is None:
+        ap.error(f"--method {args.method} needs --checkpoint")
+    elif not args.checkpoint.exists():
         print(f"error: checkpoint {args.checkpoint} does not exist", file=sys.stderr)
         return 2
-    resolution = evalset.meta.get("processing_resolution", 768) if args.processing_resolution is None else args.processing_resolution
-    name = args.name or (f"ssd:{args.checkpoint.resolve().name}" if args.checkpoint else args.method)
-    config = run_config(args, evalset, name, resolution)
+    protocol = evalset.protocol
+    if args.processing_resolution is None:
+        resolution, processing_hw = protocol.processing_resolution, protocol.processing_size
+    else:
+        resolution, processing_hw = args.processing_resolution, None
+    name = args.name or (f"{args.method}:{args.checkpoint.resolve().name}" if args.checkpoint else args.method)
+    config = run_config(args, evalset, name, resolution, processing_hw)
     settings = parse_points(args.num_points)
     names = evalset.names[: args.limit] if args.limit else evalset.names
 
@@ -148,7 +170,16 @@ def main(argv=None) -> int:
         log.info("resuming: %d of %d results already in %s", len(done & wanted), len(wanted), args.out / "results.csv")
 
     if todo:
-        method = SSD(args.checkpoint, args.dtype, resolution) if args.checkpoint else Interpolation()
+        if args.method == "interpolation":
+            method = Interpolation()
+        else:
+            from ssd_jax.checkpoint import CheckpointError
+
+            try:
+                method = SSD(args.checkpoint, args.dtype, resolution, processing_hw, args.method)
+            except CheckpointError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
         writer = RowWriter(args.out / "results.csv", rows)
         bar = tqdm(total=len(wanted), initial=len(done & wanted), desc=f"{name} on {evalset.dataset}", unit="img",
                    disable=args.no_progress)
@@ -158,9 +189,10 @@ def main(argv=None) -> int:
                 for setting in settings:
                     if (setting, n) in done:
                         continue
-                    sparse = s.sparse if setting == STORED else sparse_from_gt(s.gt, int(setting), SEED)
+                    sparse = (s.sparse if setting == STORED else
+                              protocol.points_to_image(sparse_from_gt(s.gt, int(setting), SEED), s.rgb.shape[:2]))
                     row = {"setting": setting, "name": n, "num_points": int((sparse > 0).sum()),
-                           **evaluate_one(method, s.rgb, sparse, s.gt)}
+                           **evaluate_one(method, s.rgb, sparse, s.gt, protocol)}
                     writer.write(row)
                     rows.append(row)
                     bar.update(1)
@@ -174,8 +206,10 @@ def main(argv=None) -> int:
     for s, v in summary["settings"].items():
         bad = f", {len(v['not_evaluated'])} not evaluated: {', '.join(list(v['not_evaluated'])[:5])}" if v["not_evaluated"] else ""
         print(f"{s}: {v['evaluated']}/{v['images']} images, MAE {v['mae']:.4f} RMSE {v['rmse']:.4f} m "
-              f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), latency median {v['latency_median_s'] * 1e3:.1f} ms "
-              f"(first {v['latency_first_s'] * 1e3:.0f} ms){bad}")
+              f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), time per image: mean "
+              f"{v['latency_mean_s'] * 1e3:.1f} ms, median {v['latency_median_s'] * 1e3:.1f} ms "
+              f"(first call, with compilation: {v['latency_first_s'] * 1e3:.0f} ms){bad}")
+    print(f"protocol: {protocol.name} ({protocol.description})")
     return 0
 
 

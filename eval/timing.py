@@ -11,7 +11,8 @@ D_C, the channel mean and the least-squares fit (JAX: one jitted function; torch
 ``convert.torch_pipeline.TorchSSD`` under ``inference_mode``, NCHW and channels_last). JAX and
 torch each run in their own worker process (``eval.timing_workers``; ``--one-process`` to share
 one), called in turn (JAX, torch, torch-CL, JAX, ...) after warm-up so that machine drift cancels;
-the table gives the median and spread (min-max) per setting and the JAX/torch ratio against
+the table gives the median, the mean (the paper's Table 3 reports means) and the spread (min-max)
+per setting and the JAX/torch ratio of medians against
 torch's faster layout. JAX compile time is reported apart. FLOPs come from XLA's cost analysis of
 the compiled function; achieved FLOP/s = FLOPs / median latency, next to a measured matmul peak.
 Peak memory: device allocator peaks on GPU; on CPU the resident-set growth of the worker during
@@ -129,12 +130,14 @@ def _gb(x):
 
 def print_table(rows: list[dict], title: str) -> None:
     print(f"\n{title}")
-    head = ("setting", "runner", "median ms", "min-max ms", "img/s", "peak GiB", "TFLOP/img", "TFLOP/s", "JAX/torch")
+    head = ("setting", "runner", "median ms", "mean ms", "min-max ms", "img/s", "peak GiB", "TFLOP/img", "TFLOP/s",
+            "JAX/torch")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
     for r in rows:
         s = r["stats"]
-        print(" | ".join([r["setting"], r["runner"], _ms(s["median_s"]), f"{_ms(s['min_s'])}-{_ms(s['max_s'])}",
+        print(" | ".join([r["setting"], r["runner"], _ms(s["median_s"]), _ms(s["mean_s"]),
+                          f"{_ms(s['min_s'])}-{_ms(s['max_s'])}",
                           f"{r['batch'] / s['median_s']:.2f}", _gb(s["peak_memory_bytes"]),
                           "" if r.get("flops") is None else f"{r['flops'] / r['batch'] / 1e12:.2f}",
                           "" if r.get("flops") is None else f"{r['flops'] / s['median_s'] / 1e12:.3f}",

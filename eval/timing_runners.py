@@ -101,7 +101,8 @@ class Runner:
     def stats(self) -> dict:
         t = self.times
         mem = [m for m in self.memory if m is not None]
-        return {"median_s": statistics.median(t), "min_s": min(t), "max_s": max(t), "n": len(t),
+        return {"median_s": statistics.median(t), "mean_s": statistics.fmean(t), "min_s": min(t), "max_s": max(t),
+                "n": len(t),
                 "times_s": list(t), **{k: [c[k] for c in self.counters] for k in ("user_s", "system_s", "minor_faults", "peak_rss_bytes", "pid")},
                 "peak_memory_bytes": max(mem) if mem else None}
 

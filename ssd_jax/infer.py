@@ -1,7 +1,7 @@
 """Dense metric depth from an RGB image and a sparse depth map.
 
     python -m ssd_jax.infer --checkpoint CKPT --image IMG.png --sparse SPARSE.npy --out DEPTH.npy
-        [--processing-resolution N] [--vis DEPTH.png] [--dtype float32|bfloat16]
+        [--processing-resolution N] [--vis DEPTH.png] [--dtype float32|bfloat16] [--method ssd|e2e-ls]
 
 Folder mode: ``--image DIR --sparse DIR --out DIR [--vis DIR]`` pairs ``DIR/name.png`` (or
 .jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and ``VIS/name.png``).
@@ -51,6 +51,9 @@ def main(argv=None) -> int:
     p.add_argument("--processing-resolution", type=int, default=768, help="longer side (0 = native); default 768")
     p.add_argument("--vis", type=Path, help="colour-mapped depth PNG (or folder)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--method", choices=("ssd", "e2e-ls"), default="ssd",
+                   help="ssd: Marigold-SSD (default); e2e-ls: the plain VAE decoder without the condition, then "
+                        "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
 
@@ -63,7 +66,7 @@ def main(argv=None) -> int:
 
     try:
         pipe = Pipeline.from_checkpoint(args.checkpoint, dtype=args.dtype,
-                                        processing_resolution=args.processing_resolution)
+                                        processing_resolution=args.processing_resolution, method=args.method)
     except CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

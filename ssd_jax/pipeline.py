@@ -5,7 +5,8 @@ Pure, jittable pieces:
   in [-1, 1]: ``m = E(rgb) * s``; UNet on ``concat(m, 0)`` at t = 999 with the empty-prompt
   embedding; ``x0 = sqrt(abar) x_t - sqrt(1 - abar) v``; ``D_C(x0 / s, cond)``; channel mean; clip.
 - :meth:`SSDModel.predict` adds the condition normalisation, the resize back to the input
-  resolution and the least-squares metric fit.
+  resolution and the least-squares metric fit. ``method="e2e-ls"`` is the paper's single-step
+  baseline (Table 2, Marigold-E2E + LS): the plain VAE decoder, no condition, then the same fit.
 
 :class:`Pipeline` is the user-facing API: ``Pipeline.from_checkpoint(path)(image, sparse) -> depth``
 with Marigold's processing resolution (longer side to N, bilinear + antialias, edge padding to a
@@ -27,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .align import align
-from .checkpoint import SSDConfig, load_checkpoint
+from .checkpoint import CheckpointError, SSDConfig, decoder_is_vae, load_checkpoint
 from .conditional_decoder import ConditionalDecoder, condition_input
 from .normalize import normalize_depth
 from .scheduler import predicted_x0
@@ -37,6 +38,7 @@ from .vae import AutoencoderKL
 log = logging.getLogger(__name__)
 DEFAULT_PROCESSING_RESOLUTION = 768
 LATENT_FACTOR = 8
+METHODS = ("ssd", "e2e-ls")  # Marigold-SSD; Marigold-E2E + least squares (the plain decoder D)
 
 
 class InputError(ValueError):
@@ -79,21 +81,37 @@ class SSDModel:
         img = self.decoder.apply({"params": params["conditional_decoder"]}, x0 / self.scaling, cond)
         return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
 
-    def relative_depth(self, params: Mapping, rgb: jax.Array, cond: jax.Array) -> jax.Array:
-        return self.decode(params, self.denoise(params, self.encode_rgb(params, rgb)), cond)
+    def decode_plain(self, params: Mapping, x0: jax.Array) -> jax.Array:
+        """Scaled depth latent -> relative depth ``[B, H, W]`` through the plain VAE decoder D, run
+        from D_C's ``post_quant_conv`` + ``decoder`` params (D itself when D_C is untrained)."""
+        dc = params["conditional_decoder"]
+        vae_params = {k: dc[k] for k in ("decoder", "post_quant_conv") if k in dc}
+        img = self.vae.apply({"params": vae_params}, x0 / self.scaling, method=AutoencoderKL.decode)
+        return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
+
+    def relative_depth(self, params: Mapping, rgb: jax.Array, cond: jax.Array | None, method: str = "ssd") -> jax.Array:
+        x0 = self.denoise(params, self.encode_rgb(params, rgb))
+        if method == "e2e-ls":
+            return self.decode_plain(params, x0)
+        if method != "ssd":
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        return self.decode(params, x0, cond)
 
     def predict(self, params: Mapping, rgb: jax.Array, sparse_proc: jax.Array, valid_proc: jax.Array,
-                sparse: jax.Array, valid: jax.Array, crop: tuple[int, int] | None = None):
+                sparse: jax.Array, valid: jax.Array, crop: tuple[int, int] | None = None, method: str = "ssd"):
         """Full forward.
 
         rgb ``[B, Hp, Wp, 3]`` in [-1, 1] (processing grid, padded to a multiple of 8);
         sparse_proc/valid_proc ``[B, Hp, Wp]`` the sparse metres moved onto that grid;
         sparse/valid ``[B, H, W]`` the original sparse metres (the fit happens there);
-        crop: the unpadded processing size. Returns ``(depth [B, H, W] metres, relative [B, H, W]
-        in [-1, 1], degenerate [B] bool)``.
+        crop: the unpadded processing size; method: ``"ssd"`` or ``"e2e-ls"`` (no condition).
+        Returns ``(depth [B, H, W] metres, relative [B, H, W] in [-1, 1], degenerate [B] bool)``.
         """
-        norm, _, _ = normalize_depth(sparse_proc, valid_proc)
-        rel = self.relative_depth(params, rgb, self.condition(norm, valid_proc))
+        cond = None
+        if method == "ssd":
+            norm, _, _ = normalize_depth(sparse_proc, valid_proc)
+            cond = self.condition(norm, valid_proc)
+        rel = self.relative_depth(params, rgb, cond, method)
         if crop is not None:
             rel = rel[:, : crop[0], : crop[1]]
         if rel.shape[1:] != sparse.shape[1:]:
@@ -215,30 +233,52 @@ class Prediction:
 
 
 class Pipeline:
-    """``Pipeline.from_checkpoint(path)(image, sparse) -> depth [H, W] float32 metres``."""
+    """``Pipeline.from_checkpoint(path)(image, sparse) -> depth [H, W] float32 metres``.
+
+    ``method``: ``"ssd"`` (Marigold-SSD) or ``"e2e-ls"`` (the plain VAE decoder without the
+    condition, then the least-squares fit: Marigold-E2E + LS on a freshly converted checkpoint).
+    """
 
     def __init__(self, params: Mapping, config: SSDConfig, dtype: Any = jnp.float32,
-                 processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION):
+                 processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd"):
+        if method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
         self.model = SSDModel(config, dtype)
         self.params = jax.device_put(jax.tree_util.tree_map(jnp.asarray, dict(params)))
         self.processing_resolution = processing_resolution
-        self._predict = jax.jit(self.model.predict, static_argnames=("crop",))
+        self.method = method
+        self._predict = jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, dtype: Any = jnp.float32,
-                        processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION) -> Pipeline:
+                        processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd") -> Pipeline:
+        """``method="e2e-ls"`` needs a checkpoint whose D_C decoder is still the VAE's (``python -m
+        convert`` of a Marigold-E2E folder): a fine-tuned SSD checkpoint raises ``CheckpointError``."""
         params, config = load_checkpoint(path)
-        return cls(params, config, dtype, processing_resolution)
+        if method == "e2e-ls" and not decoder_is_vae(path, params):
+            raise CheckpointError(
+                f"{path} is a fine-tuned Marigold-SSD checkpoint: it has no plain VAE decoder, so e2e-ls cannot run "
+                "from it; convert the Marigold-E2E folder itself (python -m convert --src DIR --out CKPT)")
+        return cls(params, config, dtype, processing_resolution, method)
 
-    def __call__(self, image: Any, sparse: Any, processing_resolution: int | None = None) -> np.ndarray:
-        return self.predict(image, sparse, processing_resolution).depth
+    def __call__(self, image: Any, sparse: Any, processing_resolution: int | None = None,
+                 processing_hw: tuple[int, int] | None = None) -> np.ndarray:
+        return self.predict(image, sparse, processing_resolution, processing_hw).depth
 
-    def predict(self, image: Any, sparse: Any, processing_resolution: int | None = None) -> Prediction:
+    def predict(self, image: Any, sparse: Any, processing_resolution: int | None = None,
+                processing_hw: tuple[int, int] | None = None) -> Prediction:
+        """``processing_hw``: an explicit (H, W) processing size (e.g. DDAD's 480x768) instead of
+        the longer side to ``processing_resolution``."""
         rgb = prepare_image(image)
         h, w = rgb.shape[:2]
         depth, valid = prepare_sparse(sparse, (h, w))
-        res = self.processing_resolution if processing_resolution is None else processing_resolution
-        size = processing_size(h, w, res)
+        if processing_hw is not None:
+            size = (int(processing_hw[0]), int(processing_hw[1]))
+            if min(size) < 1:
+                raise InputError(f"processing size must be positive, got {size[0]}x{size[1]}")
+        else:
+            res = self.processing_resolution if processing_resolution is None else processing_resolution
+            size = processing_size(h, w, res)
         psize = (padded(size[0]), padded(size[1]))
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
         rgb_proc = resize_and_pad(jnp.asarray(rgb[None]), size, psize)

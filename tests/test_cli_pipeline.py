@@ -89,6 +89,59 @@ def test_export_then_import_round_trip(setup, tmp_path):
     assert jax.tree_util.tree_structure(p1) == jax.tree_util.tree_structure(p2)
 
 
+def test_condition_variants_convert_export_and_load(tmp_path, capsys):
+    """The paper's 3-channel condition is the default; --condition-mask opts into the 4-channel one;
+    a conditional_decoder/ folder brings its own (config.json condition_channels) and a conflicting
+    flag is refused; both variants export and come back identical."""
+    from ssd_jax.conditional_decoder import has_condition_mask
+
+    src = tmp_path / "src"
+    make_random_pipeline(src, tiny=True, seed=7)
+    for flag, mask in (([], False), (["--condition-mask"], True)):
+        ckpt = tmp_path / f"ckpt_{mask}"
+        assert convert_main(["--src", str(src), "--out", str(ckpt), *flag]) == 0
+        params, config = load_checkpoint(ckpt)
+        assert config.condition_mask is mask and has_condition_mask(params["conditional_decoder"]) is mask
+        out = tmp_path / f"exported_{mask}"
+        assert convert_main(["--export", str(ckpt), "--out", str(out)]) == 0
+        dc_cfg = json.loads((out / "conditional_decoder" / "config.json").read_text())
+        assert dc_cfg["condition_channels"] == (4 if mask else 3)
+        assert convert_main(["--src", str(out), "--out", str(tmp_path / f"again_{mask}"), "--text-embedding",
+                             str(out / "text_embedding.npy")]) == 0
+        p2, c2 = load_checkpoint(tmp_path / f"again_{mask}")
+        assert c2 == config
+        k1 = params["conditional_decoder"]["condition_encoder"]["conv_in"]["kernel"]
+        np.testing.assert_array_equal(k1, p2["conditional_decoder"]["condition_encoder"]["conv_in"]["kernel"])
+    assert convert_main(["--src", str(tmp_path / "exported_False"), "--out", str(tmp_path / "clash"), "--condition-mask",
+                         "--text-embedding", str(tmp_path / "exported_False" / "text_embedding.npy")]) == 2
+    assert "3-channel condition" in capsys.readouterr().err
+
+
+def test_checkpoint_of_version_1_loads_as_the_mask_variant(tmp_path):
+    """Checkpoints written before the 3-channel condition (meta version 1, no condition_mask) load
+    as the mask variant, and their untrained D_C still counts as the plain decoder (e2e-ls)."""
+    from ssd_jax.checkpoint import decoder_is_vae
+    from ssd_jax.pipeline import Pipeline
+
+    src = tmp_path / "src"
+    make_random_pipeline(src, tiny=True, seed=8)
+    ckpt = tmp_path / "ckpt"
+    assert convert_main(["--src", str(src), "--out", str(ckpt), "--condition-mask"]) == 0
+    meta_file = ckpt / "meta" / "metadata"
+    meta = json.loads(meta_file.read_text())
+    assert meta["version"] == 2 and meta["decoder_is_vae"] is True
+    del meta["config"]["condition_mask"], meta["decoder_is_vae"]
+    meta_file.write_text(json.dumps({**meta, "version": 1}))
+    params, config = load_checkpoint(ckpt)
+    assert config.condition_mask is True and decoder_is_vae(ckpt, params)
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    sp = np.where(rng.uniform(size=(32, 32)) < 0.1, rng.uniform(1, 9, (32, 32)), 0).astype(np.float32)
+    ssd = Pipeline.from_checkpoint(ckpt, processing_resolution=0)(img, sp)
+    e2e = Pipeline.from_checkpoint(ckpt, processing_resolution=0, method="e2e-ls")(img, sp)
+    np.testing.assert_allclose(e2e, ssd, rtol=1e-5, atol=1e-5)  # D_C == D at init, in either variant
+
+
 def test_converter_errors(setup, tmp_path, capsys):
     assert convert_main(["--src", str(tmp_path / "nope"), "--out", str(tmp_path / "c")]) == 2
     assert "does not exist" in capsys.readouterr().err

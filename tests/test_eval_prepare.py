@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 from scipy.io import savemat
 
-from eval.datasets import NYU_INTRINSICS
+from eval.datasets import NYU_INTRINSICS, nyu_crop_of
 from eval.layout import EvalSet
 from eval.lidar_filter import filter_lidar_outliers
 from eval.prepare import main as prepare_main
@@ -97,20 +97,27 @@ def test_lidar_filter_removes_background_behind_foreground_edge():
 # ------------------------------------------------------------------------------------------ datasets
 
 
-def test_prepare_nyu_hdf5(tmp_path):
-    n, h, w = 3, 228, 304
-    img = RNG.integers(0, 256, (n, h, w, 3), dtype=np.uint8)
+def _nyu_bundles(folder, img):
+    """The sparsity-agnostic-DC bundles for 304x228 images ``img``: GT and 500 hints of it."""
+    n, h, w = img.shape[:3]
     gt = np.stack([_depth(h, w) for _ in range(n)]).astype(np.float32)
     hints = np.zeros((n, 1, h, w), np.float32)
     for i in range(n):
         m = select_points(gt[i] > 0, 500)
         hints[i, 0][m] = gt[i][m]
-    with h5py.File(tmp_path / "nyu_img_gt.h5", "w") as f:
+    with h5py.File(folder / "nyu_img_gt.h5", "w") as f:
         f["img"], f["gt"] = img, gt[:, None]
-    with h5py.File(tmp_path / "nyu_pred_with_500.h5", "w") as f:
+    with h5py.File(folder / "nyu_pred_with_500.h5", "w") as f:
         f["hints"] = hints
-    es = _prepare("nyu", tmp_path, tmp_path / "out")
+    return gt, hints
+
+
+def test_prepare_nyu_hdf5(tmp_path):
+    img = RNG.integers(0, 256, (3, 228, 304, 3), dtype=np.uint8)
+    gt, hints = _nyu_bundles(tmp_path, img)
+    es = _prepare("nyu", tmp_path, tmp_path / "out", "--protocol", "marigold-dc")
     assert es.names == ["0000", "0001", "0002"] and es.meta["processing_resolution"] == 768
+    assert es.meta["protocol"]["name"] == "marigold-dc" and es.protocol.eval_crop is None
     s = es.load("0001")
     np.testing.assert_array_equal(s.rgb, img[1])
     np.testing.assert_array_equal(s.gt, gt[1])
@@ -119,31 +126,93 @@ def test_prepare_nyu_hdf5(tmp_path):
     np.testing.assert_allclose(s.intrinsics, NYU_INTRINSICS)
 
 
+def _nyu_official(folder, test_ndxs, n_total=6):
+    """The official labelled set as released: ``nyu_depth_v2_labeled.mat`` (MATLAB v7.3, i.e. HDF5
+    behind a 512-byte MATLAB header; ``images`` stored [N, 3, 640, 480]) and ``splits.mat`` (v5,
+    1-based ``testNdxs``). Images are smooth so their 304x228 crops are distinct."""
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
+    full = np.stack([np.stack([128 + 100 * np.sin(xx / (20 + 7 * k) + c) * np.cos(yy / (15 + 3 * k))
+                               for c in range(3)], -1) for k in range(n_total)]).astype(np.uint8)
+    path = folder / "nyu_depth_v2_labeled.mat"
+    with h5py.File(path, "w", userblock_size=512) as f:
+        f["images"] = np.transpose(full, (0, 3, 2, 1))
+        f["depths"] = RNG.uniform(0.5, 9, (n_total, 640, 480)).astype(np.float32)
+    with open(path, "r+b") as f:
+        f.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2012 HDF5 schema 1.00 .".ljust(116))
+    savemat(folder / "splits.mat", {"testNdxs": np.asarray(test_ndxs, np.float64)[:, None],
+                                    "trainNdxs": np.asarray([i for i in range(1, n_total + 1) if i not in test_ndxs],
+                                                            np.float64)[:, None]})
+    return full
+
+
+def test_prepare_nyu_paper_protocol_official_images_mapped_hints_and_crop(tmp_path):
+    test_ndxs = [5, 2, 6]
+    full = _nyu_official(tmp_path, test_ndxs)
+    crops = np.stack([nyu_crop_of(full[k - 1]) for k in test_ndxs])
+    gt, hints = _nyu_bundles(tmp_path, crops)
+    es = _prepare("nyu", tmp_path, tmp_path / "out")  # the paper's protocol is the default
+    p = es.protocol
+    assert es.meta["protocol"]["name"] == "paper" and p.processing_resolution == 0
+    assert p.eval_resize == (240, 320) and p.eval_crop == (6, 8, 228, 304)
+    for i, k in enumerate(test_ndxs):
+        s = es.load(f"{i:04d}")
+        np.testing.assert_array_equal(s.rgb, full[k - 1])  # the model sees the official 640x480 image
+        np.testing.assert_array_equal(s.gt, gt[i])  # scored against the bundle's 304x228 GT
+        ys, xs = np.nonzero(hints[i, 0])
+        assert len(ys) == 500 and (s.sparse > 0).sum() == 500  # the same 500 hints...
+        np.testing.assert_array_equal(s.sparse[2 * (ys + 6), 2 * (xs + 8)], hints[i, 0][ys, xs])  # ...on 640x480
+    # The crop: a linear ramp over the 640x480 prediction comes back, on the 304x228 grid, as the
+    # ramp at the centres of the 2x2 blocks the crop's pixels were made from.
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float32)
+    ramp = 2.0 + 0.01 * yy + 0.003 * xx
+    got = p.to_gt_grid(ramp)
+    cy, cx = np.mgrid[0:228, 0:304].astype(np.float32)
+    want = 2.0 + 0.01 * (2 * (cy + 6) + 0.5) + 0.003 * (2 * (cx + 8) + 0.5)
+    assert got.shape == (228, 304) and np.abs(got - want).max() < 1e-4
+    # Hints taken on the GT grid (a --num-points sweep) land where the bundles' do.
+    np.testing.assert_array_equal(p.points_to_image(hints[1, 0], (480, 640)), es.load("0001").sparse)
+
+
+def test_prepare_nyu_paper_protocol_refuses_bundles_of_another_order(tmp_path, capsys):
+    full = _nyu_official(tmp_path, [5, 2, 6])
+    _nyu_bundles(tmp_path, np.stack([nyu_crop_of(full[k - 1]) for k in (2, 5, 6)]))
+    assert prepare_main(["--dataset", "nyu", "--src", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "bundle image 0 does not match official test image 5" in err
+    (tmp_path / "splits.mat").unlink()
+    assert prepare_main(["--dataset", "nyu", "--src", str(tmp_path), "--out", str(tmp_path / "o2")]) == 2
+    assert "NYUv2 official splits not found" in capsys.readouterr().err
+
+
 def test_prepare_nyu_missing_key_is_named(tmp_path, capsys):
     with h5py.File(tmp_path / "nyu_img_gt.h5", "w") as f:
         f["img"] = np.zeros((1, 4, 4, 3), np.uint8)
     with h5py.File(tmp_path / "nyu_pred_with_500.h5", "w") as f:
         f["hints"] = np.zeros((1, 4, 4), np.float32)
-    assert prepare_main(["--dataset", "nyu", "--src", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert prepare_main(["--dataset", "nyu", "--protocol", "marigold-dc", "--src", str(tmp_path),
+                         "--out", str(tmp_path / "o")]) == 2
     assert "no dataset 'gt'" in capsys.readouterr().err
 
 
 def test_prepare_scannet_frames_split_and_units(tmp_path):
     src = tmp_path / "scans"
     depths = {}
-    for scene, frame in (("scene0707_00", "15"), ("scene0708_00", "30"), ("scene0708_00", "45")):
-        _rgb(src / scene / "color" / f"{frame}.jpg", 968, 1296, "JPEG")  # ScanNet's colour size
+    # Frames on disk in both naming styles: ScanNet's exporter ("15.jpg") and Marigold-DC's ("0045.jpg").
+    for scene, frame, file in (("scene0707_00", "15", "15"), ("scene0708_00", "30", "30"), ("scene0708_00", "45", "0045")):
+        _rgb(src / scene / "color" / f"{file}.jpg", 968, 1296, "JPEG")  # ScanNet's colour size
         d = _depth(480, 640, 0.3, 6.0)
-        _png16(src / scene / "depth" / f"{frame}.png", d, 1000)  # uint16 millimetres
+        _png16(src / scene / "depth" / f"{file}.png", d, 1000)  # uint16 millimetres
         depths[f"{scene}_{frame}"] = np.round(d * 1000) / 1000
         (src / scene / "intrinsic").mkdir(exist_ok=True)
         np.savetxt(src / scene / "intrinsic" / "intrinsic_depth.txt", np.diag([577.6, 578.7, 1, 1]))
     split = tmp_path / "split.txt"
-    split.write_text("scene0707_00/15\nscene0708_00/45\n")
+    split.write_text("scene0707_00/0015\nscene0708_00/45\n")  # and both styles in the list
     es = _prepare("scannet", src, tmp_path / "out", "--split", str(split))
     assert es.names == ["scene0707_00_15", "scene0708_00_45"]
     s = es.load("scene0708_00_45")
     assert s.rgb.shape == (480, 640, 3)
+    lanczos = Image.open(src / "scene0708_00" / "color" / "0045.jpg").convert("RGB").resize((640, 480), Image.LANCZOS)
+    np.testing.assert_array_equal(s.rgb, np.asarray(lanczos))  # Marigold-DC's resize
     np.testing.assert_allclose(s.gt, depths["scene0708_00_45"], atol=1e-6)
     assert (s.sparse > 0).sum() == 500 and np.all(s.sparse[s.sparse > 0] == s.gt[s.sparse > 0])
     np.testing.assert_array_equal(s.sparse > 0, select_points(s.gt > 0, 500))  # seed 2024
@@ -240,7 +309,9 @@ def test_prepare_ddad_pregenerated(tmp_path):
     np.savetxt(root / "intrinsics" / "0000000000.txt", np.eye(3) * 2000)
     es = _prepare("ddad", tmp_path, tmp_path / "out")
     s = es.load("0000000000")
-    assert s.gt.shape == (1216, 1936) and es.meta["processing_resolution"] == 768
+    assert s.gt.shape == (1216, 1936) and es.protocol.processing_size == (480, 768)  # the paper: 768x480
+    dc = _prepare("ddad", tmp_path, tmp_path / "out_dc", "--protocol", "marigold-dc")
+    assert dc.protocol.processing_resolution == 768 and dc.protocol.processing_size is None
     assert s.sparse[510, 959] == 0 and (s.sparse > 0).sum() == (hints > 0).sum() - 1
     np.testing.assert_allclose(s.gt, np.round(gt * 256) / 256, atol=1e-5)
     meta = json.loads((tmp_path / "out" / "meta.json").read_text())

@@ -160,3 +160,54 @@ def test_eval_run_records_images_without_gt_and_bad_input(setup, tmp_path, capsy
     assert "2 not evaluated" in capsys.readouterr().out
     assert run_main(["--data", str(tmp_path / "nowhere"), "--method", "interpolation", "--out", str(out)]) == 2
     assert "eval.prepare" in capsys.readouterr().err
+
+
+def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_decoder(setup, tmp_path, capsys):
+    """Marigold-E2E + LS (the plain decoder, no condition) is what SSD computes while D_C equals D."""
+    d = setup
+    make_random_pipeline(tmp_path / "e2e", tiny=True, seed=5)  # no conditional_decoder/: D_C initialised from D
+    assert convert_main(["--src", str(tmp_path / "e2e"), "--out", str(tmp_path / "e2e_ckpt")]) == 0
+    common = ["--data", str(d / "data"), "--checkpoint", str(tmp_path / "e2e_ckpt"), "--processing-resolution", "64",
+              "--no-progress", "--limit", "2"]
+    assert run_main([*common, "--out", str(tmp_path / "ssd")]) == 0
+    assert run_main([*common, "--method", "e2e-ls", "--out", str(tmp_path / "e2e_ls")]) == 0
+    ssd, e2e = _rows(tmp_path / "ssd" / "results.csv"), _rows(tmp_path / "e2e_ls" / "results.csv")
+    for a, b in zip(ssd, e2e):
+        assert float(b["mae"]) == pytest.approx(float(a["mae"]), rel=1e-5)
+        assert float(b["rmse"]) == pytest.approx(float(a["rmse"]), rel=1e-5)
+    summary = json.loads((tmp_path / "e2e_ls" / "summary.json").read_text())
+    assert summary["algorithm"] == "e2e-ls" and summary["method"] == "e2e-ls:e2e_ckpt"
+    assert summary["protocol"]["name"] == "paper"
+    st = summary["settings"]["stored"]
+    lat = [float(r["latency_s"]) for r in e2e]
+    assert st["latency_first_s"] == pytest.approx(lat[0]) and st["latency_mean_s"] == pytest.approx(np.mean(lat[1:]))
+    assert "time per image: mean" in capsys.readouterr().out
+    # A checkpoint with a trained D_C (the fixture's random fusion weights) has no plain decoder.
+    assert run_main(["--data", str(d / "data"), "--checkpoint", str(d / "ckpt"), "--method", "e2e-ls",
+                     "--out", str(tmp_path / "refused"), "--no-progress"]) == 2
+    assert "has no plain VAE decoder" in capsys.readouterr().err
+    # The reproduction table puts each run beside the paper's row of its algorithm.
+    from eval.report import load_paper_results, reproduction_table
+
+    paper = load_paper_results()
+    runs = [json.loads((tmp_path / f / "summary.json").read_text()) for f in ("ssd", "e2e_ls")]
+    for r in runs:
+        r["dataset"] = "nyu"  # as if on NYUv2, to meet the paper's figures
+    table = reproduction_table(runs, paper, {"ssd:e2e_ckpt": "ssd-low-density"})
+    e2e_mae = runs[1]["settings"]["stored"]["mae"]
+    assert f"| e2e-ls:e2e_ckpt (e2e-ls) | NYUv2 | {e2e_mae:.3f} | 0.134 | {e2e_mae - 0.134:+.3f} |" in table
+    assert "| ssd:e2e_ckpt (ssd-low-density) | NYUv2 |" in table and "| 0.045 |" in table
+
+
+def test_paper_results_transcribe_table_2():
+    """The shipped figures are the paper's Table 2 (spot checks, and each Avg is the plain mean)."""
+    from eval.report import load_paper_results
+
+    paper = load_paper_results()
+    m = paper["methods"]
+    assert m["ssd"]["results"]["kitti"] == [0.454, 1.496] and m["e2e-ls"]["results"]["ddad"] == [7.901, 14.231]
+    assert m["ssd-low-density"]["results"]["nyu"] == [0.045, 0.128] and m["interpolation"]["results"]["ddad"] == [1.598, 6.831]
+    for key in ("ssd", "ssd-low-density", "marigold-dc", "marigold-dc-ensemble", "e2e-ls", "marigold-ls", "vpp4dc"):
+        res = m[key]["results"]
+        for k in (0, 1):
+            assert np.mean([res[d][k] for d in paper["datasets"]]) == pytest.approx(res["average"][k], abs=6e-4), key

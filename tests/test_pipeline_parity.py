@@ -79,6 +79,15 @@ def test_tiny_pipeline_matches_torch(tiny):
     assert max(e for d, e in errs if d == "bfloat16") <= 5e-2
 
 
+def test_tiny_pipeline_mask_variant_matches_torch(tmp_path):
+    """The opt-in 4-channel condition (C x3 + validity mask, random mask weights) end to end."""
+    make_random_pipeline(tmp_path / "src", tiny=True, conditional_decoder=True, condition_mask=True, seed=3)
+    import_pipeline(tmp_path / "src", tmp_path / "ckpt")
+    assert load_checkpoint(tmp_path / "ckpt")[1].condition_mask
+    errs = check(tmp_path / "src", tmp_path / "ckpt", [(32, 32)], "tiny mask variant")
+    assert max(e for _, e in errs) <= 1e-4
+
+
 def test_pipeline_api_equals_model_at_native_resolution(tiny):
     """Pipeline (processing resolution 0, size a multiple of 8) == SSDModel.predict on the same input."""
     params, config = load_checkpoint(tiny / "ckpt")

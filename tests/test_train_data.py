@@ -120,3 +120,86 @@ def test_sparse_density():
     for density in (0.0016, 0.05):
         m = sample_sparse(valid, density, rng)
         assert m.sum() == max(2, round(density * valid.size)) and not (m & ~valid).any()
+
+
+# ------------------------------------------------------------------------------------------ the paper's training set
+
+
+def _vkitti_release(root, frames=2, h=375, w=1242):
+    """A Virtual KITTI 2 release in its two trees: 2 scenes x (the 5 weather variations, clone and a
+    rotated one) x 2 cameras x ``frames`` frames."""
+    for s, scene in enumerate(("Scene01", "Scene02")):
+        for v, variation in enumerate(("morning", "fog", "rain", "sunset", "overcast", "clone", "15-deg-left")):
+            write_vkitti_layout(root, frames, h, w, seed=10 * s + v, scene=scene, variation=variation,
+                                cameras=("Camera_0", "Camera_1"), release_trees=True)
+    return root
+
+
+def test_vkitti_takes_the_papers_variations_and_both_cameras(tmp_path):
+    root = _vkitti_release(tmp_path, frames=2, h=20, w=30)
+    ds = VirtualKITTI2(root, crop=False)
+    assert len(ds) == 2 * 5 * 2 * 2  # scenes x weather variations x cameras x frames: not clone, not rotated
+    variations = {p[0].relative_to(ds.rgb_root).parts[1] for p in ds.items}
+    assert variations == {"morning", "fog", "rain", "sunset", "overcast"}
+    assert {p[0].parent.name for p in ds.items} == {"Camera_0", "Camera_1"}
+    assert all(d.is_file() and "vkitti_2.0.3_depth" in str(d) for _, d in ds.items)
+    one = VirtualKITTI2(root, crop=False, variations=("clone",), cameras=("Camera_1",))
+    assert len(one) == 2 * 2 and ds.load(3)["depth"].shape == (20, 30)
+
+
+def test_hypersim_filename_list(tmp_path):
+    write_hypersim_layout(tmp_path, "train", 4, 16, 24)
+    full = Hypersim(tmp_path, "train", size=None)
+    listing = tmp_path / "filename_list_train_filtered.txt"
+    rel = [(r.relative_to(tmp_path / "train"), d.relative_to(tmp_path / "train")) for r, d in full.items]
+    listing.write_text("\n".join(f"{r} {d}" for r, d in rel[1:3]) + "\n")
+    ds = Hypersim(tmp_path, "train", size=None, filenames=listing)
+    assert ds.items == full.items[1:3]
+    listing.write_text("just_one_column.png\n")
+    with pytest.raises(DataError, match="line 1"):
+        Hypersim(tmp_path, "train", filenames=listing)
+
+
+def test_config_lists_parse():
+    from train.config import PRESETS, apply_overrides
+
+    cfg = apply_overrides(PRESETS["paper"], ["vkitti_cameras=Camera_0", "vkitti_variations=fog, rain"])
+    assert cfg.vkitti_cameras == ("Camera_0",) and cfg.vkitti_variations == ("fog", "rain")
+    assert PRESETS["paper"].vkitti_variations == ("morning", "fog", "rain", "sunset", "overcast")
+    assert PRESETS["paper"].vkitti_cameras == ("Camera_0", "Camera_1") and not PRESETS["paper"].condition_mask
+
+
+def test_data_check_counts_and_lists_every_bad_file(tmp_path, capsys):
+    from train.data.check import main as check_main
+
+    hs = tmp_path / "Hypersim" / "processed"
+    write_hypersim_layout(hs, "train", 3, 768, 1024)  # 3 frames at the release's size, one scene each
+    vk = _vkitti_release(tmp_path / "vkitti2", frames=1)
+    argv = ["--hypersim", str(hs), "--vkitti", str(vk), "--no-progress"]
+    assert check_main(argv) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("hypersim: 3 samples, 3 scenes, cameras cam_00, depth ")
+    assert out[1].startswith("vkitti: 20 samples, 2 scenes, variations fog,morning,overcast,rain,sunset, "
+                             "cameras Camera_0,Camera_1, depth ")
+    assert len(out) == 2
+    # Break four files and one folder: each is named, and the exit code says so.
+    ds = Hypersim(hs, "train", size=None)
+    ds.items[0][1].unlink()  # missing depth
+    ds.items[1][0].write_bytes(ds.items[1][0].read_bytes()[:200])  # truncated image
+    Image.fromarray(np.zeros((10, 12), np.uint16)).save(ds.items[2][1])  # mis-sized depth
+    vds = VirtualKITTI2(vk)
+    vds.items[0][1].write_bytes(b"garbage")  # unreadable depth
+    rain_cam1 = vds.rgb_root / "Scene02" / "rain" / "frames" / "rgb" / "Camera_1"
+    for p in rain_cam1.iterdir():
+        p.unlink()
+    rain_cam1.rmdir()  # a whole camera folder of one variation missing (its depth stays)
+    assert check_main(argv) == 1
+    text = capsys.readouterr().out
+    assert text.startswith("hypersim: 3 samples") and "\nvkitti: 19 samples" in text
+    assert f"missing depth file {ds.items[0][1]}" in text
+    assert f"unreadable image file {ds.items[1][0]}" in text
+    assert f"mis-sized depth file {ds.items[2][1]}: 12x10, the release's is 1024x768" in text
+    assert f"unreadable depth file {vds.items[0][1]}" in text
+    assert f"missing folder {rain_cam1}" in text
+    assert "missing image file for " in text and "Scene02/rain/frames/depth/Camera_1/depth_00000.png" in text
+    assert check_main(["--vkitti", str(tmp_path / "nowhere"), "--no-progress"]) == 2

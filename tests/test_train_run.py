@@ -51,6 +51,41 @@ def test_overrides_and_presets():
     assert PRESETS["paper_low_density"].density_max == 0.005
 
 
+def test_build_model_takes_the_configured_condition_variant(tmp_path):
+    """A converted checkpoint of either variant trains in the configured one: a zero mask channel
+    is added, an untrained one dropped; a trained mask channel cannot be dropped."""
+    from convert.__main__ import main as convert_main
+    from convert.make_random import make_random_pipeline
+    from ssd_jax.checkpoint import load_checkpoint, save_checkpoint
+    from ssd_jax.conditional_decoder import has_condition_mask
+    from train.run import build_model
+
+    make_random_pipeline(tmp_path / "src", tiny=True, text_encoder=False, seed=2)
+    ckpt = tmp_path / "ckpt"
+    assert convert_main(["--src", str(tmp_path / "src"), "--out", str(ckpt), "--text-embedding",
+                         str(tmp_path / "src" / "text_embedding.npy")]) == 0
+    base = apply_overrides(PRESETS["paper"], [f"init={ckpt}"])
+    params, config = build_model(base)
+    assert not config.condition_mask and not has_condition_mask(params["conditional_decoder"])
+    params, config = build_model(apply_overrides(base, ["condition_mask=true"]))
+    assert config.condition_mask and has_condition_mask(params["conditional_decoder"])
+    params["conditional_decoder"]["condition_encoder"]["conv_in"]["kernel"][..., 3, :] = 0.1  # "trained"
+    save_checkpoint(tmp_path / "masked", params, config)
+    with pytest.raises(SystemExit, match="trained validity-mask weights"):
+        build_model(apply_overrides(base, [f"init={tmp_path / 'masked'}"]))
+    assert load_checkpoint(tmp_path / "masked")[1].condition_mask
+
+
+def test_mask_variant_trains_and_exports(tmp_path):
+    out = _run(tmp_path / "w", "steps=2", "save_every=2", "condition_mask=true", f"synthetic_dir={tmp_path / 's'}")
+    assert out.returncode == 0, out.stdout + out.stderr
+    from ssd_jax.checkpoint import load_checkpoint
+
+    params, config = load_checkpoint(tmp_path / "w" / "export")
+    assert config.condition_mask
+    assert params["conditional_decoder"]["condition_encoder"]["conv_in"]["kernel"].shape[2] == 4
+
+
 def test_resume_after_sigkill_is_exact(tmp_path):
     synth = tmp_path / "synthetic"
     common = ["steps=24", "save_every=12", f"synthetic_dir={synth}"]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from .data.datasets import VKITTI_CAMERAS, VKITTI_VARIATIONS
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -19,7 +21,12 @@ class TrainConfig:
     # Data
     data: str = "synthetic"  # "synthetic" or "hypersim_vkitti"
     hypersim: str = ""
+    # Marigold's Hypersim training list (data_split/hypersim_depth/filename_list_train_filtered.txt: the
+    # paper's 365 scenes, 54K samples); empty: every sample of <hypersim>/train/filename_meta_train.csv.
+    hypersim_list: str = ""
     vkitti: str = ""
+    vkitti_variations: tuple[str, ...] = VKITTI_VARIATIONS  # the paper's 5 weather variations
+    vkitti_cameras: tuple[str, ...] = VKITTI_CAMERAS  # both cameras (>21K samples)
     synthetic_dir: str = ""  # default: <workdir>/synthetic
     synthetic_train_scenes: int = 192
     synthetic_eval_scenes: int = 16
@@ -87,6 +94,8 @@ def _parse_value(field: dataclasses.Field, text: str) -> Any:
         return int(text)
     if typ == "float":
         return float(text)
+    if typ.startswith("tuple[str"):
+        return tuple(p.strip() for p in text.split(",") if p.strip())
     if typ.startswith("tuple"):
         parts = text.lower().replace("x", ",").split(",")
         return tuple(int(p) for p in parts)
@@ -94,7 +103,8 @@ def _parse_value(field: dataclasses.Field, text: str) -> Any:
 
 
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """``["steps=100", "lr_unet=1e-5", "synthetic_size=96x128"]`` -> new config. Unknown keys error."""
+    """``["steps=100", "lr_unet=1e-5", "synthetic_size=96x128", "vkitti_cameras=Camera_0"]`` -> new
+    config (string lists comma-separated). Unknown keys error."""
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
     changes = {}
     for item in overrides:
@@ -109,4 +119,5 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
 
 
 def to_dict(config: TrainConfig) -> dict:
-    return dataclasses.asdict(config)
+    """JSON-ready (tuples as lists), so a config read back from a checkpoint compares equal."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}

@@ -96,14 +96,16 @@ def build_datasets(cfg: TrainConfig, workdir: Path):
             write_hypersim_layout(root / "hypersim", "train", cfg.synthetic_train_scenes - n_street, h, w, cfg.seed)
             write_hypersim_layout(root / "hypersim", "val", cfg.synthetic_eval_scenes, h, w, cfg.seed)
             write_vkitti_layout(root / "vkitti", n_street, h, w, cfg.seed)
-        train = [Hypersim(root / "hypersim", "train", size=None), VirtualKITTI2(root / "vkitti", crop=False)]
+        train = [Hypersim(root / "hypersim", "train", size=None),
+                 VirtualKITTI2(root / "vkitti", crop=False, variations=cfg.vkitti_variations, cameras=cfg.vkitti_cameras)]
         return train, [cfg.hypersim_fraction, 1 - cfg.hypersim_fraction], Hypersim(root / "hypersim", "val", size=None)
     if cfg.data == "hypersim_vkitti":
         if not cfg.hypersim or not cfg.vkitti:
             raise SystemExit("error: the paper preset needs --hypersim DIR and --vkitti DIR")
-        hs = Hypersim(cfg.hypersim, "train")
+        hs = Hypersim(cfg.hypersim, "train", filenames=cfg.hypersim_list or None)
         val = Hypersim(cfg.hypersim, "val") if (Path(cfg.hypersim) / "val" / "filename_meta_val.csv").is_file() else None
-        return [hs, VirtualKITTI2(cfg.vkitti)], [cfg.hypersim_fraction, 1 - cfg.hypersim_fraction], val
+        vk = VirtualKITTI2(cfg.vkitti, variations=cfg.vkitti_variations, cameras=cfg.vkitti_cameras)
+        return [hs, vk], [cfg.hypersim_fraction, 1 - cfg.hypersim_fraction], val
     raise SystemExit(f"error: unknown data {cfg.data!r} (synthetic or hypersim_vkitti)")
 
 

@@ -3,14 +3,18 @@
 Each reader lists its samples at construction (paths only) and loads one sample by index:
 ``{"rgb": uint8 [H, W, 3], "depth": float32 [H, W] metres, "valid": bool [H, W]}``.
 
-- Hypersim (Marigold preprocessing): ``<root>/<split>/filename_meta_<split>.csv`` (columns
-  ``rgb_path``, ``depth_path`` relative to the split folder), tone-mapped RGB PNG,
-  ``depth_plane`` uint16 millimetres; resized to 480x640 (RGB bilinear, depth nearest); valid
-  where 1e-5 < d < 65 m.
-- Virtual KITTI 2: ``<root>/<Scene>/<variation>/frames/rgb/Camera_<k>/rgb_<n>.jpg`` and
-  ``.../frames/depth/Camera_<k>/depth_<n>.png`` uint16 centimetres (sky = 655.35 m); KITTI
-  benchmark crop 352x1216 (top = H - 352, left = (W - 1216) / 2); valid where 1e-5 < d < 80 m
-  (so the sky is excluded).
+- Hypersim (Marigold preprocessing, 1024x768): ``<root>/<split>/filename_meta_<split>.csv``
+  (columns ``rgb_path``, ``depth_path`` relative to the split folder), or a filename list
+  (lines ``rgb_path depth_path``, e.g. Marigold's ``filename_list_train_filtered.txt``: the paper's
+  365 scenes, 54K samples), tone-mapped RGB PNG, ``depth_plane`` uint16 millimetres; resized to
+  480x640 (RGB bilinear, depth nearest); valid where 1e-5 < d < 65 m.
+- Virtual KITTI 2 (1242x375): ``<Scene>/<variation>/frames/rgb/Camera_<k>/rgb_<n>.jpg`` and
+  ``.../frames/depth/Camera_<k>/depth_<n>.png`` uint16 centimetres (sky = 655.35 m), in one tree
+  or in the release's two (``vkitti_2.0.3_rgb/`` and ``vkitti_2.0.3_depth/``, or ``rgb/`` and
+  ``depth/``) under the root. The paper's set: every scene in the weather variations morning, fog,
+  rain, sunset and overcast (not clone or the rotated ones), both cameras; KITTI benchmark crop
+  352x1216 (bottom-centre: top = H - 352, left = (W - 1216) / 2); valid where 1e-5 < d < 80 m (so
+  the sky is excluded).
 """
 
 from __future__ import annotations
@@ -20,6 +24,12 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+
+HYPERSIM_RELEASE_SIZE = (768, 1024)  # H, W of Marigold's preprocessed Hypersim
+VKITTI_RELEASE_SIZE = (375, 1242)  # H, W of Virtual KITTI 2's frames
+VKITTI_VARIATIONS = ("morning", "fog", "rain", "sunset", "overcast")  # the paper's weather variations
+VKITTI_CAMERAS = ("Camera_0", "Camera_1")
 
 
 class DataError(RuntimeError):
@@ -69,19 +79,47 @@ def _resize(rgb: np.ndarray, depth: np.ndarray, size: tuple[int, int]):
 class Hypersim:
     name = "hypersim"
     max_depth = 65.0
+    release_size = HYPERSIM_RELEASE_SIZE
 
-    def __init__(self, root: str | Path, split: str = "train", size: tuple[int, int] | None = (480, 640)):
+    def __init__(self, root: str | Path, split: str = "train", size: tuple[int, int] | None = (480, 640),
+                 filenames: str | Path | None = None):
+        """``filenames``: a list of ``rgb_path depth_path`` lines relative to ``root/split``
+        (Marigold's ``filename_list_train_filtered.txt``); default: ``filename_meta_<split>.csv``."""
         self.dir = Path(root) / split
-        meta = self.dir / f"filename_meta_{split}.csv"
+        if filenames:
+            self.items = self._from_list(Path(filenames))
+        else:
+            self.items = self._from_csv(self.dir / f"filename_meta_{split}.csv")
+        self.size = size
+
+    def _from_csv(self, meta: Path) -> list[tuple[Path, Path]]:
         if not meta.is_file():
             raise DataError(f"Hypersim: no {meta} (expected Marigold's preprocessed layout)")
         with open(meta, newline="") as f:
             rows = list(csv.DictReader(f))
         if not rows or "rgb_path" not in rows[0] or "depth_path" not in rows[0]:
             raise DataError(f"Hypersim: {meta} lacks rgb_path/depth_path columns")
-        self.items = [(self.dir / r["rgb_path"], self.dir / r["depth_path"]) for r in rows
-                      if r.get("included_in_public_release", "True") not in ("False", "false", "0")]
-        self.size = size
+        return [(self.dir / r["rgb_path"], self.dir / r["depth_path"]) for r in rows
+                if r.get("included_in_public_release", "True") not in ("False", "false", "0")]
+
+    def _from_list(self, path: Path) -> list[tuple[Path, Path]]:
+        if not path.is_file():
+            raise DataError(f"Hypersim: filename list {path} does not exist")
+        items = []
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            parts = line.split()
+            if not parts:
+                continue
+            if len(parts) < 2:
+                raise DataError(f"Hypersim: {path} line {n} is not 'rgb_path depth_path': {line!r}")
+            items.append((self.dir / parts[0], self.dir / parts[1]))
+        if not items:
+            raise DataError(f"Hypersim: filename list {path} lists no samples")
+        return items
+
+    @staticmethod
+    def scene_of(item: tuple[Path, Path]) -> str:
+        return item[0].parent.name
 
     def __len__(self) -> int:
         return len(self.items)
@@ -94,23 +132,51 @@ class Hypersim:
         return {"rgb": rgb, "depth": depth.astype(np.float32), "valid": (depth > 1e-5) & (depth < self.max_depth)}
 
 
+def vkitti_roots(root: Path) -> tuple[Path, Path]:
+    """(RGB tree, depth tree) of a Virtual KITTI 2 root: one merged tree, or the release's two."""
+    for rgb_name, depth_name in (("vkitti_2.0.3_rgb", "vkitti_2.0.3_depth"), ("rgb", "depth")):
+        if (root / rgb_name).is_dir() and (root / depth_name).is_dir():
+            return root / rgb_name, root / depth_name
+    return root, root
+
+
 class VirtualKITTI2:
     name = "vkitti"
     max_depth = 80.0
     crop_size = (352, 1216)
+    release_size = VKITTI_RELEASE_SIZE
 
-    def __init__(self, root: str | Path, crop: bool = True, cameras: tuple[str, ...] = ("Camera_0",)):
+    def __init__(self, root: str | Path, crop: bool = True, variations: tuple[str, ...] = VKITTI_VARIATIONS,
+                 cameras: tuple[str, ...] = VKITTI_CAMERAS):
+        """Every ``Scene*`` in each of ``variations`` (folder names, e.g. ``morning`` or
+        ``15-deg-left``) and ``cameras``, frames in order."""
         root = Path(root)
         if not root.is_dir():
             raise DataError(f"Virtual KITTI 2: {root} does not exist")
+        self.rgb_root, self.depth_root = vkitti_roots(root)
+        self.scenes = sorted(p.name for p in self.rgb_root.glob("Scene*") if p.is_dir())
+        self.variations, self.cameras = tuple(variations), tuple(cameras)
         self.items = []
-        for cam in cameras:
-            for rgb in sorted(root.glob(f"Scene*/*/frames/rgb/{cam}/rgb_*.jpg")):
-                n = rgb.stem.split("_")[-1]
-                self.items.append((rgb, rgb.parents[2] / "depth" / cam / f"depth_{n}.png"))
+        for scene in self.scenes:
+            for variation in self.variations:
+                for cam in self.cameras:
+                    for rgb in sorted((self.rgb_root / scene / variation / "frames" / "rgb" / cam).glob("rgb_*.jpg")):
+                        self.items.append((rgb, self.depth_path(rgb)))
         if not self.items:
-            raise DataError(f"Virtual KITTI 2: no Scene*/*/frames/rgb/Camera_*/rgb_*.jpg under {root}")
+            raise DataError(f"Virtual KITTI 2: no Scene*/<{'|'.join(self.variations)}>/frames/rgb/"
+                            f"<{'|'.join(self.cameras)}>/rgb_*.jpg under {root}")
         self.crop = crop
+
+    def depth_path(self, rgb: Path) -> Path:
+        """``.../Scene01/fog/frames/rgb/Camera_0/rgb_00042.jpg`` -> its ``depth_00042.png``."""
+        rel = rgb.relative_to(self.rgb_root)
+        scene, variation, _, _, cam = rel.parts[:5]
+        n = rgb.stem.split("_")[-1]
+        return self.depth_root / scene / variation / "frames" / "depth" / cam / f"depth_{n}.png"
+
+    @staticmethod
+    def scene_of(item: tuple[Path, Path]) -> str:
+        return item[0].parents[4].name
 
     def __len__(self) -> int:
         return len(self.items)

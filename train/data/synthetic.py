@@ -41,15 +41,21 @@ def write_hypersim_layout(root: str | Path, split: str, n: int, h: int, w: int, 
 
 
 def write_vkitti_layout(root: str | Path, n: int, h: int, w: int, seed: int = 0, scene: str = "Scene01",
-                        variation: str = "clone") -> Path:
-    """Streets as Virtual KITTI 2: ``root/<Scene>/<variation>/frames/{rgb,depth}/Camera_0/``
-    ``rgb_NNNNN.jpg`` and ``depth_NNNNN.png`` (uint16 cm, sky = 65535)."""
-    base = Path(root) / scene / variation / "frames"
-    (base / "rgb" / "Camera_0").mkdir(parents=True, exist_ok=True)
-    (base / "depth" / "Camera_0").mkdir(parents=True, exist_ok=True)
-    for i in range(n):
-        rgb, depth = render_scene(i, "street", h, w, seed)
-        Image.fromarray(rgb).save(base / "rgb" / "Camera_0" / f"rgb_{i:05d}.jpg", quality=95)
-        cm = np.where(depth > 0, np.minimum(np.round(depth * 100), 65534), 65535).astype(np.uint16)
-        Image.fromarray(cm).save(base / "depth" / "Camera_0" / f"depth_{i:05d}.png")
+                        variation: str = "morning", cameras: tuple[str, ...] = ("Camera_0",),
+                        release_trees: bool = False) -> Path:
+    """Streets as Virtual KITTI 2: ``root/<Scene>/<variation>/frames/{rgb,depth}/<camera>/``
+    ``rgb_NNNNN.jpg`` and ``depth_NNNNN.png`` (uint16 cm, sky = 65535). ``release_trees``: RGB and
+    depth in the release's two trees, ``root/vkitti_2.0.3_rgb/...`` and ``root/vkitti_2.0.3_depth/...``."""
+    rgb_root, depth_root = (Path(root) / "vkitti_2.0.3_rgb", Path(root) / "vkitti_2.0.3_depth") if release_trees \
+        else (Path(root), Path(root))
+    for k, cam in enumerate(cameras):
+        rgb_dir = rgb_root / scene / variation / "frames" / "rgb" / cam
+        depth_dir = depth_root / scene / variation / "frames" / "depth" / cam
+        rgb_dir.mkdir(parents=True, exist_ok=True)
+        depth_dir.mkdir(parents=True, exist_ok=True)
+        for i in range(n):
+            rgb, depth = render_scene(i, "street", h, w, seed + 100 * k)
+            Image.fromarray(rgb).save(rgb_dir / f"rgb_{i:05d}.jpg", quality=95)
+            cm = np.where(depth > 0, np.minimum(np.round(depth * 100), 65534), 65535).astype(np.uint16)
+            Image.fromarray(cm).save(depth_dir / f"depth_{i:05d}.png")
     return Path(root)
