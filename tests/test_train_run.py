@@ -76,14 +76,24 @@ def test_build_model_takes_the_configured_condition_variant(tmp_path):
     assert load_checkpoint(tmp_path / "masked")[1].condition_mask
 
 
-def test_mask_variant_trains_and_exports(tmp_path):
-    out = _run(tmp_path / "w", "steps=2", "save_every=2", "condition_mask=true", f"synthetic_dir={tmp_path / 's'}")
-    assert out.returncode == 0, out.stdout + out.stderr
+def test_mask_variant_trains_exports_and_an_old_run_resumes_as_it(tmp_path):
     from ssd_jax.checkpoint import load_checkpoint
 
+    synth = f"synthetic_dir={tmp_path / 's'}"
+    out = _run(tmp_path / "w", "steps=2", "save_every=2", "condition_mask=true", synth)
+    assert out.returncode == 0, out.stdout + out.stderr
     params, config = load_checkpoint(tmp_path / "w" / "export")
     assert config.condition_mask
     assert params["conditional_decoder"]["condition_encoder"]["conv_in"]["kernel"].shape[2] == 4
+    # A run started before the 3-channel condition: its checkpoint's config has no condition_mask.
+    meta_file = tmp_path / "w" / "checkpoints" / "2" / "meta" / "metadata"
+    meta = json.loads(meta_file.read_text())
+    del meta["config"]["condition_mask"]
+    meta_file.write_text(json.dumps(meta))
+    again = _run(tmp_path / "w", "steps=3", "save_every=3", synth)  # the same command, no condition_mask
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "predates the 3-channel condition" in again.stdout + again.stderr and "resuming from step 2" in again.stdout
+    assert load_checkpoint(tmp_path / "w" / "export")[1].condition_mask
 
 
 def test_resume_after_sigkill_is_exact(tmp_path):

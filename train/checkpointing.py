@@ -30,6 +30,10 @@ class TrainCheckpoints:
             force=True)
         self.manager.wait_until_finished()
 
+    def meta(self, step: int) -> dict:
+        """The run config and the rest of a step's ``meta``, without its arrays."""
+        return self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+
     def restore(self, step: int, like_state: Any) -> tuple[Any, dict, dict]:
         """Restore into the structure, dtypes and shardings of ``like_state``."""
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like_state)

@@ -222,13 +222,19 @@ class MetricsLog:
 def run(cfg: TrainConfig, workdir: Path) -> dict:
     workdir = workdir.resolve()
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     n_dev = jax.device_count()
     mesh = jax.make_mesh((n_dev,), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
     data_sharding = NamedSharding(mesh, P("data"))
     log.info("devices: %d x %s; effective batch %d = %d micro x %d accumulation x %d devices",
              n_dev, jax.devices()[0].platform, cfg.effective_batch, cfg.micro_batch, cfg.accumulation, n_dev)
 
+    ckpts = TrainCheckpoints(workdir / "checkpoints", cfg.keep)
+    latest = ckpts.latest_step()
+    if latest is not None and "condition_mask" not in ckpts.meta(latest).get("config", {}):
+        # Runs started before the 3-channel condition trained the mask variant: resume them as such.
+        log.info("the run in %s predates the 3-channel condition: resuming it with condition_mask=true", workdir)
+        cfg = dataclasses.replace(cfg, condition_mask=True)
+    (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     params, ssd_config = build_model(cfg)
     model = SSDModel(ssd_config, cfg.dtype, remat=cfg.remat)
     eval_model = SSDModel(ssd_config, cfg.dtype)
@@ -249,9 +255,7 @@ def run(cfg: TrainConfig, workdir: Path) -> dict:
     it = training_iterator(datasets, weights, local_batch, cfg.seed + 1000 * jax.process_index(),
                            (cfg.density_min, cfg.density_max), cfg.hflip, cfg.skip_corrupt, cfg.num_workers)
 
-    ckpts = TrainCheckpoints(workdir / "checkpoints", cfg.keep)
     start = 0
-    latest = ckpts.latest_step()
     state = {"trainable": trainable, "opt_state": opt_state, "step": jnp.asarray(0, jnp.int32), "rng": rng}
     if latest is not None:
         state, data_state, meta = ckpts.restore(latest, state)
