@@ -22,6 +22,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from .conditional_decoder import has_condition_mask
 from .configs import ConfigError, UNetConfig, VAEConfig
 from .scheduler import SchedulerConfig
 
@@ -89,8 +90,6 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
     tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in PARAM_GROUPS})
-    from .conditional_decoder import has_condition_mask
-
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"the conditional decoder's params do not match condition_mask={config.condition_mask}")
     meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict(), "decoder_is_vae": bool(decoder_is_vae)}
@@ -148,8 +147,6 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     missing = [g for g in PARAM_GROUPS if g not in params]
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks the param group(s) {missing}")
-    from .conditional_decoder import has_condition_mask
-
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"checkpoint {path}: its meta says condition_mask={config.condition_mask} but the "
                               "conditional decoder's conv_in does not match")

@@ -43,7 +43,6 @@ from .layers import Downsample2D, Dtype, conv
 from .vae import Decoder, DownEncoderBlock2D, VAEMidBlock
 
 
-
 def condition_channels(condition_mask: bool) -> int:
     """3 (C replicated, the paper) or 4 (C replicated + validity mask)."""
     return 4 if condition_mask else 3

@@ -174,10 +174,17 @@ def test_dc_matches_torch_reference_tiny(mask):
 
 @pytest.mark.slow
 def test_dc_matches_torch_reference_full():
-    """The paper's 3-channel D_C at the full SD2 config (the mask variant shares all but conv_in)."""
-    errs = check_dc_vs_torch(rc.SD2_VAE, [(8, 8), (8, 12)], seed=14)
-    print("D_C full SD2 rel err (3-channel condition)", errs)
-    assert max(errs) <= 1e-5
+    """The paper's 3-channel D_C at the full SD2 config. With direct convolutions (torch's algorithm)
+    <= 1e-5; with the CPU default (Winograd F(4x4, 3x3), im2col) its fp32 rounding adds up to ~1.2e-5
+    (measured), bounded at 2e-5."""
+    from ssd_jax import winograd
+
+    with winograd.conv_algorithm_scope("direct"):
+        direct = check_dc_vs_torch(rc.SD2_VAE, [(8, 8), (8, 12)], seed=14)
+    auto = check_dc_vs_torch(rc.SD2_VAE, [(8, 8), (8, 12)], seed=14)
+    print("D_C full SD2 rel err (3-channel condition): direct", direct, "auto", auto)
+    assert max(direct) <= 1e-5
+    assert max(auto) <= 2e-5
 
 
 @pytest.mark.parametrize("channels", [3, 4])
