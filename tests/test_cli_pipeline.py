@@ -55,6 +55,20 @@ def test_infer_folder_mode(setup, tmp_path):
     assert (tmp_path / "vis" / "a.png").is_file()
 
 
+def test_infer_e2e_ls_needs_the_plain_decoder(setup, tmp_path, capsys):
+    """--method e2e-ls runs on a fresh conversion (as SSD does there) and refuses a trained D_C."""
+    d = setup
+    args = ["--image", str(d / "imgs" / "a.png"), "--sparse", str(d / "sparse" / "a.npy"), "--processing-resolution", "32"]
+    assert infer_main(["--checkpoint", str(d / "ckpt"), *args, "--out", str(tmp_path / "x.npy"), "--method", "e2e-ls"]) == 2
+    assert "fine-tuned Marigold-SSD checkpoint" in capsys.readouterr().err and not (tmp_path / "x.npy").exists()
+    make_random_pipeline(tmp_path / "e2e", tiny=True, seed=4)
+    assert convert_main(["--src", str(tmp_path / "e2e"), "--out", str(tmp_path / "e2e_ckpt")]) == 0
+    for method in ("ssd", "e2e-ls"):
+        assert infer_main(["--checkpoint", str(tmp_path / "e2e_ckpt"), *args, "--out", str(tmp_path / f"{method}.npy"),
+                           "--method", method]) == 0
+    np.testing.assert_allclose(np.load(tmp_path / "e2e-ls.npy"), np.load(tmp_path / "ssd.npy"), rtol=1e-5, atol=1e-5)
+
+
 def test_embedding_is_the_padded_77_token_clip_output(setup):
     params, config = load_checkpoint(setup / "ckpt")
     emb = np.asarray(params["text_embedding"])

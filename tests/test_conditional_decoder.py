@@ -179,8 +179,8 @@ def test_dc_matches_torch_reference_full():
     (measured), bounded at 2e-5."""
     from ssd_jax import winograd
 
-    with winograd.conv_algorithm_scope("direct"):
-        direct = check_dc_vs_torch(rc.SD2_VAE, [(8, 8), (8, 12)], seed=14)
+    with winograd.conv_algorithm_scope("direct"):  # one size: each is a full-config compile
+        direct = check_dc_vs_torch(rc.SD2_VAE, [(8, 12)], seed=14)
     auto = check_dc_vs_torch(rc.SD2_VAE, [(8, 8), (8, 12)], seed=14)
     print("D_C full SD2 rel err (3-channel condition): direct", direct, "auto", auto)
     assert max(direct) <= 1e-5
