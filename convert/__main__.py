@@ -7,10 +7,10 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
 from ssd_jax.checkpoint import CheckpointError
+from ssd_jax.cli_logging import setup_logging
 from ssd_jax.configs import ConfigError
 
 from .pipeline_folder import export_pipeline, import_pipeline
@@ -31,8 +31,9 @@ def main(argv=None) -> int:
                    help="a D_C initialised from the VAE takes C x3 + a validity-mask channel (default: C x3, "
                         "the paper's condition); a conditional_decoder/ folder brings its own")
     p.add_argument("--force", action="store_true", help="replace an existing output")
+    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging(args.verbose)
     try:
         if args.src:
             out = import_pipeline(args.src, args.out, args.text_embedding, args.variant, args.force,

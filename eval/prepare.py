@@ -15,11 +15,12 @@ where the prediction is scored), and ``eval.run`` follows it.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 from pathlib import Path
 
 from tqdm import tqdm
+
+from ssd_jax.cli_logging import setup_logging
 
 from . import datasets
 from .layout import LayoutError, LayoutWriter
@@ -63,8 +64,9 @@ def main(argv=None) -> int:
     ap.add_argument("--num-points", type=int, help="points sampled from GT (ScanNet 500, iBims-1 1000, synthetic 500)")
     ap.add_argument("--count", type=int, default=16, help="synthetic: number of scenes")
     ap.add_argument("--size", default="240x320", help="synthetic: HxW")
+    ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging(args.verbose)
 
     protocol, expected = protocol_for(args.dataset, args.protocol), EXPECTED_COUNT[args.dataset]
     try:

@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ssd_jax import cpu_process
+from ssd_jax.cli_logging import setup_logging
 from ssd_jax.metrics import mae_rmse
 
 from .layout import EvalSet, LayoutError
@@ -125,8 +126,9 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype of the checkpoint")
     ap.add_argument("--name", help="method name in the tables (default: <method>:<checkpoint folder>, or interpolation)")
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    setup_logging(args.verbose)
 
     try:
         evalset = EvalSet(args.data)

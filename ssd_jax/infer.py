@@ -12,7 +12,6 @@ the image's resolution.
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import cpu_process
+from .cli_logging import setup_logging
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -54,8 +54,9 @@ def main(argv=None) -> int:
     p.add_argument("--method", choices=("ssd", "e2e-ls"), default="ssd",
                    help="ssd: Marigold-SSD (default); e2e-ls: the plain VAE decoder without the condition, then "
                         "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint)")
+    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
+    setup_logging(args.verbose, "%(levelname)s: %(message)s")
 
     from . import compile_cache
     from .checkpoint import CheckpointError

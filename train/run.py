@@ -27,6 +27,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ssd_jax import compile_cache, cpu_process
+from ssd_jax.cli_logging import setup_logging
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
 from ssd_jax.conditional_decoder import conditional_decoder_from_vae, has_condition_mask, with_condition_mask
 from ssd_jax.configs import config_from_dict
@@ -362,10 +363,9 @@ def main(argv=None) -> int:
     p.add_argument("--vkitti", help="Virtual KITTI 2 root")
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() (multi-host)")
     p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. steps=100 micro_batch=4")
+    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(message)s", force=True)
-    for noisy in ("absl", "orbax", "jax"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
+    setup_logging(args.verbose)
     if args.distributed:
         jax.distributed.initialize()
     compile_cache.enable()
