@@ -89,7 +89,8 @@ class TorchConditionalDecoder(nn.Module):
 
     def forward(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         feats = self.condition_encoder(cond)
-        fuse = lambda level, x: x + self.fusion[level](torch.cat([x, feats[level]], dim=1))
+        def fuse(level, x):
+            return x + self.fusion[level](torch.cat([x, feats[level]], dim=1))
         d = self.decoder
         if self.post_quant_conv is not None:
             z = self.post_quant_conv(z)

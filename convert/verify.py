@@ -31,9 +31,10 @@ def verify_vae(folder: Path, size: tuple[int, int]) -> dict[str, float]:
     import torch
     from diffusers import AutoencoderKL as TorchVAE
 
+    from ssd_jax.modeling import build_module
+
     from .diffusers_models import load_model
     from .torch_models import to_nchw, to_nhwc
-    from ssd_jax.modeling import build_module
 
     x = np.random.default_rng(0).uniform(-1, 1, (1, *size, 3)).astype(np.float32)
     model = TorchVAE.from_pretrained(folder, torch_dtype=torch.float32).eval()
@@ -54,9 +55,10 @@ def verify_unet(folder: Path, size: tuple[int, int]) -> dict[str, float]:
     import torch
     from diffusers import UNet2DConditionModel as TorchUNet
 
+    from ssd_jax.modeling import build_module
+
     from .diffusers_models import load_model
     from .torch_models import to_nchw, to_nhwc
-    from ssd_jax.modeling import build_module
 
     model = TorchUNet.from_pretrained(folder, torch_dtype=torch.float32).eval()
     cfg_t = model.config
@@ -94,7 +96,8 @@ def _models_in(folder: Path) -> list[tuple[str, Path]]:
 
     if (folder / "config.json").is_file():
         return [(read_config(folder).get("_class_name", "?"), folder)]
-    found = [(read_config(folder / s).get("_class_name", "?"), folder / s) for s in ("vae", "unet") if (folder / s / "config.json").is_file()]
+    found = [(read_config(folder / s).get("_class_name", "?"), folder / s) for s in ("vae", "unet")
+             if (folder / s / "config.json").is_file()]
     if not found:
         raise SystemExit(f"error: {folder} is neither a diffusers model folder nor a pipeline folder with vae/ or unet/")
     return found

@@ -5,7 +5,7 @@ metres, 0 = missing). A missing file or folder raises :class:`RawDataError` nami
 
 | dataset | source (``--src``) | sparse condition |
 | --- | --- | --- |
-| nyu | ``nyu_img_gt.h5`` (``img``, ``gt``) + ``nyu_pred_with_500.h5`` (``hints``); paper protocol also ``nyu_depth_v2_labeled.mat`` + ``splits.mat`` | the stored 500 hints |
+| nyu | ``nyu_img_gt.h5``, ``nyu_pred_with_500.h5`` (paper: + ``nyu_depth_v2_labeled.mat``, ``splits.mat``) | 500 hints |
 | scannet | ``sceneXXXX_XX/{color,depth}/`` frames (+ a ``scene/frame`` split list) | 500 points of GT |
 | ibims | ``*.mat`` (``data.rgb/depth/mask_invalid/mask_transp/calib``) | 1000 points of GT |
 | void150/500/1500 | ``void_release/`` with ``void_N/test_*.txt`` lists | the release's sparse maps |
@@ -173,7 +173,8 @@ def _frame_file(folder: Path, frame: str, suffixes: tuple[str, ...], what: str) 
         for ext in suffixes:
             if (folder / f"{name}{ext}").is_file():
                 return folder / f"{name}{ext}"
-    raise RawDataError(f"{what} not found: {folder / (frame + suffixes[0])} (nor as {', '.join(dict.fromkeys(names[1:])) or '-'})")
+    others = ", ".join(dict.fromkeys(names[1:])) or "-"
+    raise RawDataError(f"{what} not found: {folder / (frame + suffixes[0])} (nor as {others})")
 
 
 def scannet(src: Path, split: Path | None = None, num_points: int = 500) -> Iterator[Sample]:

@@ -121,7 +121,8 @@ def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | 
                  "| --- |" + " ---: |" * len(counts)]
         for method, c in curves.items():
             val = {k: (a, b) for k, a, b in c}
-            lines.append(f"| {method} | " + " | ".join(f"{val[k][0]:.3f} / {val[k][1]:.3f}" if k in val else "" for k in counts) + " |")
+            cells = (f"{val[k][0]:.3f} / {val[k][1]:.3f}" if k in val else "" for k in counts)
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
         parts += ["\n".join(lines) + "\n", f"![sweep](sweep_{dataset}.png)\n"]
     text = "\n".join(parts)
     (out / "report.md").write_text(text)

@@ -68,7 +68,8 @@ def summarize(rows: list[dict]) -> dict:
         lat = [r["latency_s"] for r in rs if math.isfinite(r["latency_s"])]
         out[setting] = {
             "images": len(rs), "evaluated": len(ok),
-            "not_evaluated": {r["name"]: r["error"] or "no valid GT pixel or non-finite prediction" for r, g in zip(rs, good) if not g},
+            "not_evaluated": {r["name"]: r["error"] or "no valid GT pixel or non-finite prediction"
+                              for r, g in zip(rs, good) if not g},
             "num_points_median": float(np.median([r["num_points"] for r in rs])),
             "mae": float(np.mean([r["mae"] for r in ok])) if ok else float("nan"),
             "rmse": float(np.mean([r["rmse"] for r in ok])) if ok else float("nan"),
@@ -101,13 +102,14 @@ def table2(entries: list[dict]) -> str:
     columns.sort(key=lambda c: (order.index(c[0]) if c[0] in order else len(order), c[1]))
     methods = list(dict.fromkeys(e["method"] for e in entries))
     cell = {(e["method"], e["dataset"], e["label"]): e["summary"] for e in entries}
-    head = "| Method | " + " | ".join(f"{DATASET_TITLES.get(d, d)}{' ' + l if l else ''} MAE ↓ | RMSE ↓" for d, l in columns) + " |"
+    titles = (f"{DATASET_TITLES.get(d, d)}{' ' + label if label else ''} MAE ↓ | RMSE ↓" for d, label in columns)
+    head = "| Method | " + " | ".join(titles) + " |"
     rule = "| --- |" + " ---: | ---: |" * len(columns)
     lines = [head, rule]
     for m in methods:
         vals = []
-        for d, l in columns:
-            s = cell.get((m, d, l))
+        for d, label in columns:
+            s = cell.get((m, d, label))
             vals += [_f(s["mae"]), _f(s["rmse"])] if s else ["", ""]
         lines.append(f"| {m} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"

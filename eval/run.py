@@ -159,7 +159,8 @@ def main(argv=None) -> int:
         before = json.loads(run_file.read_text())
         diff = {k: (before.get(k), v) for k, v in config.items() if before.get(k) != v}
         if diff:
-            print(f"error: {args.out} holds results of a different run ({', '.join(f'{k}: {a!r} -> {b!r}' for k, (a, b) in diff.items())}); "
+            changes = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in diff.items())
+            print(f"error: {args.out} holds results of a different run ({changes}); "
                   "use another --out", file=sys.stderr)
             return 2
     run_file.write_text(json.dumps(config, indent=2))
@@ -206,7 +207,8 @@ def main(argv=None) -> int:
     summary = write_outputs(args.out, config, [r for r in rows if (r["setting"], r["name"]) in wanted], len(wanted))
     print((args.out / "table.md").read_text())
     for s, v in summary["settings"].items():
-        bad = f", {len(v['not_evaluated'])} not evaluated: {', '.join(list(v['not_evaluated'])[:5])}" if v["not_evaluated"] else ""
+        names = ", ".join(list(v["not_evaluated"])[:5])
+        bad = f", {len(v['not_evaluated'])} not evaluated: {names}" if v["not_evaluated"] else ""
         print(f"{s}: {v['evaluated']}/{v['images']} images, MAE {v['mae']:.4f} RMSE {v['rmse']:.4f} m "
               f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), time per image: mean "
               f"{v['latency_mean_s'] * 1e3:.1f} ms, median {v['latency_median_s'] * 1e3:.1f} ms "

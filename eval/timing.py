@@ -114,7 +114,8 @@ def second_process(h: int, w: int, unet: str, conv: str, worker_env: dict) -> di
     first, second = runs
     return {"size": f"{w}x{h}", "first": first, "second": second,
             "compile_ratio": second["compile_s"] / first["compile_s"],
-            "trace_compile_ratio": (second["compile_s"] + second["trace_lower_s"]) / (first["compile_s"] + first["trace_lower_s"])}
+            "trace_compile_ratio": ((second["compile_s"] + second["trace_lower_s"])
+                                    / (first["compile_s"] + first["trace_lower_s"]))}
 
 
 # ------------------------------------------------------------------------------------------ report
@@ -347,7 +348,8 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
                     rows = run(setting, b, runners, info)
                     report["forward"] += rows
                     args.json.write_text(json.dumps(report, indent=2))  # partial results survive a crash
-                    print_table(rows, f"forward {setting} (JAX compile {info['compile_s']:.1f} s, trace {info['trace_lower_s']:.1f} s)")
+                    print_table(rows, f"forward {setting} (JAX compile {info['compile_s']:.1f} s, "
+                                      f"trace {info['trace_lower_s']:.1f} s)")
         for worker in workers:
             worker.request("drop_models")
 
@@ -374,7 +376,8 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
                 rows = _collect(setting, b, runners, info)
             else:
                 jr, info = remote(jax_worker, jax_worker.request("jax_train", dtype, args.remat, b, train_h, train_w))
-                runners = [jr] + [remote(torch_worker, torch_worker.request("torch_train", dtype, args.remat, b, train_h, train_w, lay))[0]
+                runners = [jr] + [remote(torch_worker, torch_worker.request("torch_train", dtype, args.remat, b, train_h,
+                                                                            train_w, lay))[0]
                                   for lay in ([fwd_layout] if fwd_layout else layouts[:1])]
                 rows = run(setting, b, runners, info)
             report["train"] += rows

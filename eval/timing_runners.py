@@ -101,10 +101,9 @@ class Runner:
     def stats(self) -> dict:
         t = self.times
         mem = [m for m in self.memory if m is not None]
+        per_call = {k: [c[k] for c in self.counters] for k in ("user_s", "system_s", "minor_faults", "peak_rss_bytes", "pid")}
         return {"median_s": statistics.median(t), "mean_s": statistics.fmean(t), "min_s": min(t), "max_s": max(t),
-                "n": len(t),
-                "times_s": list(t), **{k: [c[k] for c in self.counters] for k in ("user_s", "system_s", "minor_faults", "peak_rss_bytes", "pid")},
-                "peak_memory_bytes": max(mem) if mem else None}
+                "n": len(t), "times_s": list(t), **per_call, "peak_memory_bytes": max(mem) if mem else None}
 
 
 def matmul_peak(dtype: str, n: int = 4096) -> float:

@@ -165,7 +165,8 @@ def conditional_decoder_from_vae(vae_params: Mapping, config: VAEConfig, conditi
     """D_C params initialised from a VAE's params (``AutoencoderKL`` tree): D from the decoder,
     F from the encoder (see the module docstring for the block mapping; F's ``conv_in`` is E's),
     the mask channel (if any) and the fusion convs zero. Arrays are copied (numpy)."""
-    copy = lambda tree: jax.tree_util.tree_map(lambda a: np.array(a, np.float32), dict(tree))
+    def copy(tree):
+        return jax.tree_util.tree_map(lambda a: np.array(a, np.float32), dict(tree))
     enc = vae_params["encoder"]
     n = len(config.block_out_channels)
     f: dict = {"conv_in": copy(enc["conv_in"])}

@@ -17,7 +17,8 @@ from .configs import ConfigError
 PREDICTION_TYPES = ("v_prediction", "epsilon", "sample")
 # Keys that only matter for multi-step sampling, not for x0 at one fixed timestep.
 _SAMPLING_ONLY = frozenset({
-    "_class_name", "_diffusers_version", "_use_default_values", "clip_sample", "clip_sample_range", "set_alpha_to_one", "steps_offset",
+    "_class_name", "_diffusers_version", "_use_default_values", "clip_sample", "clip_sample_range", "set_alpha_to_one",
+    "steps_offset",
     "timestep_spacing", "thresholding", "dynamic_thresholding_ratio", "sample_max_value", "skip_prk_steps",
     "interpolation_type", "use_karras_sigmas", "timestep_type", "variance_type", "final_sigmas_type",
     "algorithm_type", "solver_order", "solver_type", "lower_order_final", "euler_at_final",

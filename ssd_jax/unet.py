@@ -107,10 +107,12 @@ class MidBlockCrossAttn(nn.Module):
 
     @nn.compact
     def __call__(self, x, temb, context):
-        x = remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.0")(x, temb)
-        x = remat_if(Transformer2DModel, self.remat)(self.heads, self.channels // self.heads, self.transformer_layers, self.groups,
-                               self.use_linear_projection, self.dtype, name="attentions.0")(x, context)
-        return remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.1")(x, temb)
+        resnet = remat_if(ResnetBlock2D, self.remat)
+        x = resnet(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.0")(x, temb)
+        attention = remat_if(Transformer2DModel, self.remat)
+        x = attention(self.heads, self.channels // self.heads, self.transformer_layers, self.groups,
+                      self.use_linear_projection, self.dtype, name="attentions.0")(x, context)
+        return resnet(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.1")(x, temb)
 
 
 class UNet2DConditionModel(nn.Module):

@@ -57,7 +57,8 @@ class DownEncoderBlock2D(nn.Module):
     @nn.compact
     def __call__(self, x):
         for j in range(self.num_layers):
-            x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
+            block = remat_if(ResnetBlock2D, self.remat)
+            x = block(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
         if self.add_downsample:
             x = Downsample2D(self.out_channels, padding=0, dtype=self.dtype, name="downsamplers.0")(x)
         return x
@@ -74,7 +75,8 @@ class UpDecoderBlock2D(nn.Module):
     @nn.compact
     def __call__(self, x):
         for j in range(self.num_layers):
-            x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
+            block = remat_if(ResnetBlock2D, self.remat)
+            x = block(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
         if self.add_upsample:
             x = Upsample2D(self.out_channels, dtype=self.dtype, name="upsamplers.0")(x)
         return x

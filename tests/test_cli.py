@@ -1,6 +1,10 @@
 """The verify command end to end on tiny random-weight models written by diffusers."""
 
+import pytest
+
 from convert.verify import main
+
+pytestmark = pytest.mark.cli
 
 
 def test_verify_make_random_tiny(tmp_path, capsys):

@@ -16,6 +16,8 @@ from ssd_jax.checkpoint import CheckpointError, load_checkpoint
 from ssd_jax.infer import main as infer_main
 from ssd_jax.pipeline import InputError, Pipeline
 
+pytestmark = pytest.mark.cli
+
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):

@@ -28,6 +28,8 @@ from ssd_jax.conditional_decoder import (
 from ssd_jax.configs import config_from_dict
 from ssd_jax.modeling import build_module, param_shapes
 
+pytestmark = pytest.mark.parity
+
 
 def dc_shapes(cfg, h, w, mask=False):
     dc = ConditionalDecoder(cfg, condition_mask=mask)

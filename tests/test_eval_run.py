@@ -17,6 +17,8 @@ from eval.run import main as run_main
 from ssd_jax.interpolation import barycentric_interpolate
 from ssd_jax.metrics import mae_rmse
 
+pytestmark = pytest.mark.cli
+
 
 def test_metrics_equal_hand_computed_values():
     gt = np.array([[1.0, 2.0], [0.0, 4.0]])
@@ -30,8 +32,10 @@ def test_metrics_equal_hand_computed_values():
 
 
 def test_summary_averages_per_image_and_reports_empty_gt():
-    rows = [{"setting": "stored", "name": "a", "num_points": 5, "mae": 1.0, "rmse": 2.0, "n_pixels": 10, "latency_s": 0.5, "error": ""},
-            {"setting": "stored", "name": "b", "num_points": 5, "mae": 3.0, "rmse": 4.0, "n_pixels": 30, "latency_s": 0.1, "error": ""},
+    rows = [{"setting": "stored", "name": "a", "num_points": 5, "mae": 1.0, "rmse": 2.0, "n_pixels": 10, "latency_s": 0.5,
+             "error": ""},
+            {"setting": "stored", "name": "b", "num_points": 5, "mae": 3.0, "rmse": 4.0, "n_pixels": 30, "latency_s": 0.1,
+             "error": ""},
             {"setting": "stored", "name": "c", "num_points": 0, "mae": float("nan"), "rmse": float("nan"), "n_pixels": 0,
              "latency_s": 0.1, "error": "no valid GT pixel"}]
     s = summarize(rows)["stored"]
@@ -134,7 +138,8 @@ def test_eval_run_resumes_after_interruption(setup, tmp_path):
     assert run_main(args) == 0
     again = _rows(out / "results.csv")
     assert len(again) == 8
-    key = lambda r: (r["setting"], r["name"])
+    def key(r):
+        return (r["setting"], r["name"])
     assert {key(r): (r["mae"], r["rmse"]) for r in again} == {key(r): (r["mae"], r["rmse"]) for r in full}
     assert [key(r) for r in again[:2]] == [key(r) for r in full[:2]]  # kept rows were not redone
     # A different run into the same folder is refused, results kept.

@@ -8,6 +8,8 @@ import pytest
 from eval.timing import main
 from eval.timing_workers import Worker, WorkerError, _load_leaves, _save_leaves
 
+pytestmark = pytest.mark.cli
+
 
 def test_timing_harness_writes_interleaved_figures(tmp_path):
     out = tmp_path / "timing.json"

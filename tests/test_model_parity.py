@@ -16,6 +16,8 @@ from convert.diffusers_models import load_model
 from convert.torch_models import build_diffusers_model, to_nchw, to_nhwc
 from ssd_jax.modeling import build_module
 
+pytestmark = pytest.mark.parity
+
 TOL = 1e-4
 REPORT = {}
 

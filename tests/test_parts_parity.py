@@ -27,6 +27,8 @@ from ssd_jax.layers import (
     nearest_resize,
 )
 
+pytestmark = pytest.mark.parity
+
 TOL = 1e-5
 rng = np.random.default_rng(0)
 

@@ -19,6 +19,8 @@ from convert.torch_pipeline import TorchSSD
 from ssd_jax.checkpoint import load_checkpoint
 from ssd_jax.pipeline import Pipeline, SSDModel
 
+pytestmark = pytest.mark.parity
+
 REPORT = {}
 
 

@@ -14,6 +14,8 @@ import pytest
 
 from train.config import PRESETS, apply_overrides
 
+pytestmark = pytest.mark.cli
+
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["synthetic_train_scenes=20", "synthetic_eval_scenes=2", "synthetic_size=32x32", "micro_batch=2",
          "accumulation=2", "log_every=5", "progress=false", "keep=5"]

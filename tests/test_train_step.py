@@ -27,6 +27,8 @@ from ssd_jax.pipeline import SSDModel
 from ssd_jax.training import make_train_step
 from train.config import TrainConfig
 
+pytestmark = pytest.mark.parity
+
 
 class IterExponential:
     """Marigold's schedule (src/util/lr_scheduler.py), re-derived from its definition."""
@@ -50,7 +52,8 @@ class IterExponential:
 def test_schedule_matches_iter_exponential(total, warmup):
     ref = IterExponential(total, 0.01, warmup)
     ours = jax.jit(iter_exponential(3e-5, total, 0.01, warmup))
-    steps = sorted(set(list(range(min(total, 300))) + list(range(0, total + 5, max(1, total // 200))) + [total - 1, total, total + 3]))
+    steps = sorted(set(list(range(min(total, 300))) + list(range(0, total + 5, max(1, total // 200)))
+                       + [total - 1, total, total + 3]))
     got = np.asarray(jax.vmap(ours)(jnp.asarray(steps)))
     want = 3e-5 * np.array([ref(s) for s in steps])
     np.testing.assert_allclose(got, want, rtol=2e-6, atol=1e-14)

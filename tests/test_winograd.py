@@ -133,7 +133,8 @@ def test_each_transform_pass_is_one_fusion_on_cpu():
     shapes = ((1, 64, 64, 64), (3, 3, 64, 64))
     forward = compiled_hlo(winograd.winograd_conv3x3_f4, *shapes)
     assert entry_fusions(forward) <= 9 and instructions(forward) <= 300
-    loss = lambda x, k: jnp.sum(jnp.square(winograd.winograd_conv3x3_f4(x, k)))
+    def loss(x, k):
+        return jnp.sum(jnp.square(winograd.winograd_conv3x3_f4(x, k)))
     both = compiled_hlo(jax.grad(loss, (0, 1)), *shapes)
     assert entry_fusions(both) <= 21 and instructions(both) <= 600
 

@@ -27,8 +27,8 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from ssd_jax import compile_cache, cpu_process
-from ssd_jax.cli_logging import setup_logging
 from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
+from ssd_jax.cli_logging import setup_logging
 from ssd_jax.conditional_decoder import conditional_decoder_from_vae, has_condition_mask, with_condition_mask
 from ssd_jax.configs import config_from_dict
 from ssd_jax.interpolation import barycentric_interpolate

@@ -25,7 +25,6 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-
 HYPERSIM_RELEASE_SIZE = (768, 1024)  # H, W of Marigold's preprocessed Hypersim
 VKITTI_RELEASE_SIZE = (375, 1242)  # H, W of Virtual KITTI 2's frames
 VKITTI_VARIATIONS = ("morning", "fog", "rain", "sunset", "overcast")  # the paper's weather variations
