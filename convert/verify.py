@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     src.add_argument("--make-random", type=Path, metavar="DIR", help="write random-weight SD2 VAE + Marigold UNet here first")
     p.add_argument("--tiny", action="store_true", help="with --make-random: tiny configs instead of the full ones")
     p.add_argument("--size", default="64x96", help="image size HxW (multiples of 8); default 64x96")
-    p.add_argument("--tol", type=float, default=1e-4)
+    p.add_argument("--tol", type=float, default=1e-4, help="max |jax - torch| / max |torch| allowed (default: %(default)s)")
     args = p.parse_args(argv)
     try:
         size = tuple(int(s) for s in args.size.lower().split("x"))

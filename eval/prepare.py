@@ -54,7 +54,7 @@ def samples(name: str, src: Path | None, args):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.prepare", description=__doc__.split("\n")[0])
-    ap.add_argument("--dataset", required=True, choices=sorted(TABLE))
+    ap.add_argument("--dataset", required=True, choices=sorted(TABLE), help="which benchmark the release is")
     ap.add_argument("--protocol", default=DEFAULT, choices=PROTOCOLS,
                     help="paper: Marigold-SSD's (NYUv2 needs nyu_depth_v2_labeled.mat + splits.mat beside the "
                          "bundles; DDAD processed at 768x480); marigold-dc: Marigold-DC's scripts (default: %(default)s)")
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     ap.add_argument("--split", type=Path, help="ScanNet: the frame list (lines 'sceneXXXX_XX/frame')")
     ap.add_argument("--num-points", type=int, help="points sampled from GT (ScanNet 500, iBims-1 1000, synthetic 500)")
     ap.add_argument("--count", type=int, default=16, help="synthetic: number of scenes")
-    ap.add_argument("--size", default="240x320", help="synthetic: HxW")
+    ap.add_argument("--size", default="240x320", help="synthetic: height x width (default: %(default)s)")
     ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs")
     args = ap.parse_args(argv)
     setup_logging(args.verbose)

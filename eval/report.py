@@ -132,7 +132,7 @@ def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m eval.report", description=__doc__.split("\n")[0])
     ap.add_argument("folders", nargs="+", type=Path, help="eval.run --out folders")
-    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--out", required=True, type=Path, help="folder for report.md and the sweep plots")
     ap.add_argument("--paper-row", action="append", default=[], metavar="NAME=KEY",
                     help="compare the run named NAME with the paper's row KEY (keys: see eval/paper_results.json, "
                          "e.g. ssd-low-density); repeatable")

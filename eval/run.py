@@ -118,14 +118,14 @@ def main(argv=None) -> int:
     ap.add_argument("--method", choices=["ssd", "e2e-ls", "interpolation"], default="ssd",
                     help="ssd: Marigold-SSD; e2e-ls: Marigold-E2E + least squares (the plain VAE decoder of a "
                          "freshly converted checkpoint); interpolation: barycentric, no checkpoint (default: %(default)s)")
-    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--out", required=True, type=Path, help="results folder (rerun the same command to resume)")
     ap.add_argument("--processing-resolution", type=int,
                     help="longer side in pixels, 0 = native (default: the protocol's, in the folder's meta.json)")
     ap.add_argument("--num-points", help="sparsity sweep: comma-separated point counts, e.g. 100,500,5000")
     ap.add_argument("--limit", type=int, help="only the first M images (sorted by name)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="compute dtype of the checkpoint")
     ap.add_argument("--name", help="method name in the tables (default: <method>:<checkpoint folder>, or interpolation)")
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     args = ap.parse_args(argv)
     setup_logging(args.verbose)

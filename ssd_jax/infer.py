@@ -44,13 +44,14 @@ def _pairs(image: Path, sparse: Path, out: Path, vis: Path | None):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m ssd_jax.infer", description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--checkpoint", required=True, type=Path, help="an ssd-jax inference checkpoint (python -m convert)")
     p.add_argument("--image", required=True, type=Path, help="image file or folder")
     p.add_argument("--sparse", required=True, type=Path, help=".npy [H, W] metres (0 = missing), or folder")
     p.add_argument("--out", required=True, type=Path, help="output .npy, or folder")
     p.add_argument("--processing-resolution", type=int, default=768, help="longer side (0 = native); default 768")
     p.add_argument("--vis", type=Path, help="colour-mapped depth PNG (or folder)")
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                   help="compute dtype; params stay float32 (default: %(default)s; bfloat16 belongs to GPUs)")
     p.add_argument("--method", choices=("ssd", "e2e-ls"), default="ssd",
                    help="ssd: Marigold-SSD (default); e2e-ls: the plain VAE decoder without the condition, then "
                         "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint)")

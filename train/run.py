@@ -356,7 +356,8 @@ def print_summary(s: dict) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m train.run", description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default="demo", choices=sorted(PRESETS))
+    p.add_argument("--config", default="demo", choices=sorted(PRESETS),
+                   help="preset: demo (tiny model, synthetic scenes), paper, paper_low_density (default: %(default)s)")
     p.add_argument("--workdir", type=Path, default=None, help="default: runs/<preset>")
     p.add_argument("--init", help="converted ssd-jax checkpoint to start from")
     p.add_argument("--hypersim", help="Hypersim root (Marigold preprocessed: train/filename_meta_train.csv)")

@@ -152,7 +152,7 @@ def main(argv=None) -> int:
                     help=f"comma-separated variation folders (default: {','.join(VKITTI_VARIATIONS)})")
     ap.add_argument("--vkitti-cameras", type=_names, default=VKITTI_CAMERAS,
                     help=f"comma-separated cameras (default: {','.join(VKITTI_CAMERAS)})")
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     if not args.hypersim and not args.vkitti:
         ap.error("give --hypersim DIR and/or --vkitti DIR")
