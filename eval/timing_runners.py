@@ -129,13 +129,11 @@ def _flops(compiled) -> float | None:
     return float(cost["flops"]) if cost and "flops" in cost else None
 
 
-def nominal_flops(fn, *args) -> float | None:
+def nominal_flops(direct_fn, *args) -> float | None:
     """The model's FLOPs with direct convolutions (Winograd executes fewer multiplications; the
-    achieved FLOP/s is quoted against this nominal count, as for torch), from the unoptimised HLO."""
-    from ssd_jax import winograd
-
-    with winograd.conv_algorithm_scope("direct"):
-        return _flops(jax.jit(fn).lower(*args))
+    achieved FLOP/s is quoted against this nominal count, as for torch), from the unoptimised HLO
+    of ``direct_fn``: the same function built with ``conv_algorithm="direct"``."""
+    return _flops(jax.jit(direct_fn).lower(*args))
 
 
 def _jax_memory(compiled) -> int | None:
@@ -169,16 +167,16 @@ def forward_inputs(b: int, h: int, w: int, seed: int = 0, density: float = 0.01)
     return rgb, sparse, valid
 
 
-def compile_timed(jitted, fn, *args) -> tuple[object, dict]:
+def compile_timed(jitted, direct_fn, *args) -> tuple[object, dict]:
     """Lower and compile ``jitted(*args)``, timing each phase apart, with XLA's FLOPs and memory
-    (``fn`` is the un-jitted function, for the nominal FLOP count)."""
+    (``direct_fn``: the un-jitted function with direct convolutions, for the nominal FLOP count)."""
     t0 = time.perf_counter()
     lowered = jitted.lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
     return compiled, {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
-                      "flops": nominal_flops(fn, *args), "xla_memory_bytes": _jax_memory(compiled)}
+                      "flops": nominal_flops(direct_fn, *args), "xla_memory_bytes": _jax_memory(compiled)}
 
 
 def jax_device_peak():
@@ -192,9 +190,9 @@ def jax_forward(params, config, dtype: str, b: int, h: int, w: int) -> tuple[Run
 
     from ssd_jax.pipeline import SSDModel
 
-    model = SSDModel(config, dtype)
+    model, direct = SSDModel(config, dtype), SSDModel(config, dtype, conv_algorithm="direct")
     rgb, sparse, valid = (jnp.asarray(x) for x in forward_inputs(b, h, w))
-    compiled, info = compile_timed(jax.jit(model.predict), model.predict, params, rgb, sparse, valid, sparse, valid)
+    compiled, info = compile_timed(jax.jit(model.predict), direct.predict, params, rgb, sparse, valid, sparse, valid)
     return Runner(f"jax {dtype}", lambda: jax.block_until_ready(compiled(params, rgb, sparse, valid, sparse, valid)),
                   device_peak=jax_device_peak()), info
 
@@ -261,7 +259,8 @@ def jax_train(params, config, dtype: str, remat: bool, batch: dict, keep_params:
     state = {"trainable": trainable, "opt": tx.init(trainable)}
     jb = {k: jnp.asarray(v) for k, v in batch.items()}
     step = make_train_step(model, tx)
-    compiled, info = compile_timed(jax.jit(step, donate_argnums=(0, 1)), step, state["trainable"], state["opt"],
+    direct_step = make_train_step(SSDModel(config, dtype, remat, conv_algorithm="direct"), tx)
+    compiled, info = compile_timed(jax.jit(step, donate_argnums=(0, 1)), direct_step, state["trainable"], state["opt"],
                                    frozen, jb)
 
     def call():

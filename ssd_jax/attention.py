@@ -13,7 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from .layers import Dtype, GroupNorm, conv, dense
+from .layers import Dtype, GroupNorm, conv, default_conv_algorithm, dense
 
 # Queries per block in the memory-efficient path: bounds the [heads, q, k] logits buffer.
 QUERY_CHUNK = 1024
@@ -152,6 +152,7 @@ class Transformer2DModel(nn.Module):
     norm_groups: int = 32
     use_linear_projection: bool = True
     dtype: Dtype = jnp.float32
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x, context):
@@ -163,11 +164,11 @@ class Transformer2DModel(nn.Module):
         if self.use_linear_projection:
             y = dense(inner, True, self.dtype, "proj_in")(y.reshape(b, h * w, c))
         else:
-            y = conv(inner, 1, dtype=self.dtype, name="proj_in")(y).reshape(b, h * w, inner)
+            y = conv(inner, 1, dtype=self.dtype, name="proj_in", algorithm=self.conv_algorithm)(y).reshape(b, h * w, inner)
         for i in range(self.num_layers):
             y = BasicTransformerBlock(inner, self.heads, self.dim_head, self.dtype, name=f"transformer_blocks.{i}")(y, context)
         if self.use_linear_projection:
             y = dense(c, True, self.dtype, "proj_out")(y).reshape(b, h, w, c)
         else:
-            y = conv(c, 1, dtype=self.dtype, name="proj_out")(y.reshape(b, h, w, inner))
+            y = conv(c, 1, dtype=self.dtype, name="proj_out", algorithm=self.conv_algorithm)(y.reshape(b, h, w, inner))
         return y + residual.astype(y.dtype)

@@ -39,7 +39,7 @@ import numpy as np
 
 from . import winograd
 from .configs import VAEConfig
-from .layers import Downsample2D, Dtype, conv
+from .layers import Downsample2D, Dtype, conv, default_conv_algorithm
 from .vae import Decoder, DownEncoderBlock2D, VAEMidBlock
 
 
@@ -54,23 +54,26 @@ class ConditionEncoder(nn.Module):
     config: VAEConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, cond: jax.Array) -> list[jax.Array]:
         cfg = self.config
         widths = cfg.block_out_channels
-        x = conv(widths[0], 3, dtype=self.dtype, name="conv_in")(cond.astype(self.dtype))
+        x = conv(widths[0], 3, dtype=self.dtype, name="conv_in", algorithm=self.conv_algorithm)(cond.astype(self.dtype))
         by_level = {}
         for i, width in enumerate(widths):
             block = DownEncoderBlock2D(width, cfg.layers_per_block, cfg.norm_num_groups, add_downsample=False,
-                                       dtype=self.dtype, remat=self.remat, name=f"down_blocks.{i}")
+                                       dtype=self.dtype, remat=self.remat, name=f"down_blocks.{i}",
+                                       conv_algorithm=self.conv_algorithm)
             x = block(x)
             by_level[len(widths) - i] = x
             if i >= 1:
                 # Named as diffusers would name the downsampler of block i.
-                x = Downsample2D(width, padding=0, dtype=self.dtype, name=f"down_blocks.{i}.downsamplers.0")(x)
+                x = Downsample2D(width, padding=0, dtype=self.dtype, name=f"down_blocks.{i}.downsamplers.0",
+                                 conv_algorithm=self.conv_algorithm)(x)
         by_level[0] = VAEMidBlock(widths[-1], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype,
-                                  self.remat, name="mid_block")(x)
+                                  self.remat, name="mid_block", conv_algorithm=self.conv_algorithm)(x)
         return [by_level[k] for k in range(len(widths) + 1)]
 
 
@@ -85,6 +88,7 @@ class ConditionalDecoder(nn.Module):
     dtype: Dtype = jnp.float32
     remat: bool = False
     condition_mask: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, z: jax.Array, cond: jax.Array) -> jax.Array:
@@ -96,16 +100,19 @@ class ConditionalDecoder(nn.Module):
         if tuple(cond.shape) != want:
             raise ValueError(f"condition must be {list(want)} for a latent of shape {tuple(z.shape)}, "
                              f"got {tuple(cond.shape)}")
-        features = ConditionEncoder(cfg, self.dtype, self.remat, name="condition_encoder")(cond)
+        features = ConditionEncoder(cfg, self.dtype, self.remat, name="condition_encoder",
+                                    conv_algorithm=self.conv_algorithm)(cond)
         fusers = []
         for level, feat in enumerate(features):
             fusion = nn.Conv(feat.shape[-1], (1, 1), dtype=self.dtype, param_dtype=jnp.float32,
                              kernel_init=nn.initializers.zeros, bias_init=nn.initializers.zeros,
-                             conv_general_dilated=winograd.conv_general_dilated, name=f"fusion.{level}")
+                             conv_general_dilated_cls=winograd.dispatch_class(self.conv_algorithm),
+                             name=f"fusion.{level}")
             fusers.append(_Fuser(fusion, feat))
         if cfg.use_post_quant_conv:
-            z = conv(cfg.latent_channels, 1, dtype=self.dtype, name="post_quant_conv")(z.astype(self.dtype))
-        return Decoder(cfg, self.dtype, self.remat, name="decoder")(z, fusers)
+            z = conv(cfg.latent_channels, 1, dtype=self.dtype, name="post_quant_conv",
+                     algorithm=self.conv_algorithm)(z.astype(self.dtype))
+        return Decoder(cfg, self.dtype, self.remat, name="decoder", conv_algorithm=self.conv_algorithm)(z, fusers)
 
 
 class _Fuser:

@@ -7,6 +7,7 @@ dtype. Normalisation statistics are always computed in float32.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
@@ -63,16 +64,21 @@ def remat_if(cls, flag: bool):
 
 
 def conv(features: int, kernel: int = 3, stride: int = 1, padding: int | str | None = None,
-         dtype: Dtype = jnp.float32, name: str | None = None) -> nn.Conv:
-    """A torch-style Conv2d (symmetric zero padding ``kernel // 2`` unless given); 3x3 stride-1
-    convs may take the Winograd path (``ssd_jax.winograd``)."""
+         dtype: Dtype = jnp.float32, name: str | None = None, algorithm: str | None = None) -> nn.Conv:
+    """A torch-style Conv2d (symmetric zero padding ``kernel // 2`` unless given) that convolves
+    with ``algorithm`` (``ssd_jax.winograd.ALGORITHMS``; None: the default when this is called)."""
     if padding is None:
         padding = kernel // 2
     if isinstance(padding, int):
         padding = ((padding, padding), (padding, padding))
     return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=padding,
                    dtype=dtype, param_dtype=jnp.float32, name=name,
-                   conv_general_dilated=winograd.conv_general_dilated)
+                   conv_general_dilated_cls=winograd.dispatch_class(algorithm or winograd.conv_algorithm()))
+
+
+def default_conv_algorithm():
+    """A module field holding the conv algorithm: the default at the module's construction."""
+    return dataclasses.field(default_factory=winograd.conv_algorithm)
 
 
 def dense(features: int, use_bias: bool = True, dtype: Dtype = jnp.float32, name: str | None = None) -> nn.Dense:
@@ -106,13 +112,16 @@ class Downsample2D(nn.Module):
     channels: int
     padding: int = 1
     dtype: Dtype = jnp.float32
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x):
         if self.padding == 0:
             x = jnp.pad(x, ((0, 0), (0, 1), (0, 1), (0, 0)))
-            return conv(self.channels, 3, stride=2, padding="VALID", dtype=self.dtype, name="conv")(x)
-        return conv(self.channels, 3, stride=2, padding=self.padding, dtype=self.dtype, name="conv")(x)
+            return conv(self.channels, 3, stride=2, padding="VALID", dtype=self.dtype, name="conv",
+                        algorithm=self.conv_algorithm)(x)
+        return conv(self.channels, 3, stride=2, padding=self.padding, dtype=self.dtype, name="conv",
+                    algorithm=self.conv_algorithm)(x)
 
 
 class Upsample2D(nn.Module):
@@ -120,11 +129,12 @@ class Upsample2D(nn.Module):
 
     channels: int
     dtype: Dtype = jnp.float32
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x, output_size: Sequence[int] | None = None):
         x = nearest_resize(x, output_size)
-        return conv(self.channels, 3, dtype=self.dtype, name="conv")(x)
+        return conv(self.channels, 3, dtype=self.dtype, name="conv", algorithm=self.conv_algorithm)(x)
 
 
 class ResnetBlock2D(nn.Module):
@@ -136,18 +146,19 @@ class ResnetBlock2D(nn.Module):
     eps: float
     output_scale_factor: float = 1.0
     dtype: Dtype = jnp.float32
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x, temb=None):
         h = GroupNorm(self.groups, self.eps, self.dtype, name="norm1")(x, silu=True)
-        h = conv(self.out_channels, 3, dtype=self.dtype, name="conv1")(h)
+        h = conv(self.out_channels, 3, dtype=self.dtype, name="conv1", algorithm=self.conv_algorithm)(h)
         if temb is not None:
             t = dense(self.out_channels, dtype=self.dtype, name="time_emb_proj")(nn.silu(temb))
             h = h + t[:, None, None, :]
         h = GroupNorm(self.groups, self.eps, self.dtype, name="norm2")(h, silu=True)
-        h = conv(self.out_channels, 3, dtype=self.dtype, name="conv2")(h)
+        h = conv(self.out_channels, 3, dtype=self.dtype, name="conv2", algorithm=self.conv_algorithm)(h)
         if x.shape[-1] != self.out_channels:
-            x = conv(self.out_channels, 1, dtype=self.dtype, name="conv_shortcut")(x)
+            x = conv(self.out_channels, 1, dtype=self.dtype, name="conv_shortcut", algorithm=self.conv_algorithm)(x)
         out = x.astype(h.dtype) + h
         if self.output_scale_factor != 1.0:
             out = out / self.output_scale_factor

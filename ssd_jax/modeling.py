@@ -14,11 +14,13 @@ from .unet import UNet2DConditionModel
 from .vae import AutoencoderKL
 
 
-def build_module(config: VAEConfig | UNetConfig, dtype: Any = jnp.float32):
+def build_module(config: VAEConfig | UNetConfig, dtype: Any = jnp.float32, conv_algorithm: str | None = None):
+    """``conv_algorithm``: ``ssd_jax.winograd.ALGORITHMS``; None: the default now."""
+    kw = {} if conv_algorithm is None else {"conv_algorithm": conv_algorithm}
     if isinstance(config, VAEConfig):
-        return AutoencoderKL(config, dtype)
+        return AutoencoderKL(config, dtype, **kw)
     if isinstance(config, UNetConfig):
-        return UNet2DConditionModel(config, dtype)
+        return UNet2DConditionModel(config, dtype, **kw)
     raise TypeError(f"no module for config type {type(config).__name__}")
 
 

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import winograd
 from .align import align
 from .checkpoint import CheckpointError, SSDConfig, decoder_is_vae, load_checkpoint
 from .conditional_decoder import ConditionalDecoder, condition_input
@@ -48,13 +49,18 @@ class InputError(ValueError):
 class SSDModel:
     """The three networks and the single-step constants; methods are pure functions of params."""
 
-    def __init__(self, config: SSDConfig, dtype: Any = jnp.float32, remat: bool = False):
-        """``remat``: rematerialise UNet and D_C blocks in the backward pass (training memory)."""
+    def __init__(self, config: SSDConfig, dtype: Any = jnp.float32, remat: bool = False,
+                 conv_algorithm: str | None = None):
+        """``remat``: rematerialise UNet and D_C blocks in the backward pass (training memory).
+        ``conv_algorithm``: ``ssd_jax.winograd.ALGORITHMS``; None: the default now
+        (``SSD_JAX_CONV`` or ``set_conv_algorithm``). It is fixed for this model's functions."""
         self.config = config
         self.dtype = jnp.dtype(dtype)
-        self.vae = AutoencoderKL(config.vae, self.dtype)
-        self.unet = UNet2DConditionModel(config.unet, self.dtype, remat)
-        self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask)
+        self.conv_algorithm = winograd.check_algorithm(conv_algorithm or winograd.conv_algorithm())
+        conv = self.conv_algorithm
+        self.vae = AutoencoderKL(config.vae, self.dtype, conv_algorithm=conv)
+        self.unet = UNet2DConditionModel(config.unet, self.dtype, remat, conv_algorithm=conv)
+        self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask, conv_algorithm=conv)
         self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
         self.scaling = config.vae.scaling_factor
 
@@ -240,10 +246,11 @@ class Pipeline:
     """
 
     def __init__(self, params: Mapping, config: SSDConfig, dtype: Any = jnp.float32,
-                 processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd"):
+                 processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd",
+                 conv_algorithm: str | None = None):
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-        self.model = SSDModel(config, dtype)
+        self.model = SSDModel(config, dtype, conv_algorithm=conv_algorithm)
         self.params = jax.device_put(jax.tree_util.tree_map(jnp.asarray, dict(params)))
         self.processing_resolution = processing_resolution
         self.method = method
@@ -251,7 +258,8 @@ class Pipeline:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, dtype: Any = jnp.float32,
-                        processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd") -> Pipeline:
+                        processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd",
+                        conv_algorithm: str | None = None) -> Pipeline:
         """``method="e2e-ls"`` needs a checkpoint whose D_C decoder is still the VAE's (``python -m
         convert`` of a Marigold-E2E folder): a fine-tuned SSD checkpoint raises ``CheckpointError``."""
         params, config = load_checkpoint(path)
@@ -259,7 +267,7 @@ class Pipeline:
             raise CheckpointError(
                 f"{path} is a fine-tuned Marigold-SSD checkpoint: it has no plain VAE decoder, so e2e-ls cannot run "
                 "from it; convert the Marigold-E2E folder itself (python -m convert --src DIR --out CKPT)")
-        return cls(params, config, dtype, processing_resolution, method)
+        return cls(params, config, dtype, processing_resolution, method, conv_algorithm)
 
     def __call__(self, image: Any, sparse: Any, processing_resolution: int | None = None,
                  processing_hw: tuple[int, int] | None = None) -> np.ndarray:

@@ -24,6 +24,7 @@ from .layers import (
     ResnetBlock2D,
     Upsample2D,
     conv,
+    default_conv_algorithm,
     remat_if,
 )
 
@@ -43,20 +44,22 @@ class DownBlock(nn.Module):
     output_scale_factor: float = 1.0
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x, temb, context):
         skips = []
         for j in range(self.num_layers):
             x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, self.eps, self.output_scale_factor,
-                              self.dtype, name=f"resnets.{j}")(x, temb)
+                              self.dtype, name=f"resnets.{j}", conv_algorithm=self.conv_algorithm)(x, temb)
             if self.heads is not None:
                 x = remat_if(Transformer2DModel, self.remat)(self.heads, self.out_channels // self.heads, self.transformer_layers,
                                        self.groups, self.use_linear_projection, self.dtype,
-                                       name=f"attentions.{j}")(x, context)
+                                       name=f"attentions.{j}", conv_algorithm=self.conv_algorithm)(x, context)
             skips.append(x)
         if self.add_downsample:
-            x = Downsample2D(self.out_channels, self.downsample_padding, self.dtype, name="downsamplers.0")(x)
+            x = Downsample2D(self.out_channels, self.downsample_padding, self.dtype, name="downsamplers.0",
+                             conv_algorithm=self.conv_algorithm)(x)
             skips.append(x)
         return x, skips
 
@@ -75,6 +78,7 @@ class UpBlock(nn.Module):
     output_scale_factor: float = 1.0
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x, skips: Sequence[jax.Array], temb, context, upsample_size=None):
@@ -82,13 +86,14 @@ class UpBlock(nn.Module):
         for j in range(self.num_layers):
             x = jnp.concatenate([x, skips.pop().astype(x.dtype)], axis=-1)
             x = remat_if(ResnetBlock2D, self.remat)(self.out_channels, self.groups, self.eps, self.output_scale_factor,
-                              self.dtype, name=f"resnets.{j}")(x, temb)
+                              self.dtype, name=f"resnets.{j}", conv_algorithm=self.conv_algorithm)(x, temb)
             if self.heads is not None:
                 x = remat_if(Transformer2DModel, self.remat)(self.heads, self.out_channels // self.heads, self.transformer_layers,
                                        self.groups, self.use_linear_projection, self.dtype,
-                                       name=f"attentions.{j}")(x, context)
+                                       name=f"attentions.{j}", conv_algorithm=self.conv_algorithm)(x, context)
         if self.add_upsample:
-            x = Upsample2D(self.out_channels, self.dtype, name="upsamplers.0")(x, upsample_size)
+            x = Upsample2D(self.out_channels, self.dtype, name="upsamplers.0",
+                           conv_algorithm=self.conv_algorithm)(x, upsample_size)
         return x
 
 
@@ -104,21 +109,25 @@ class MidBlockCrossAttn(nn.Module):
     output_scale_factor: float = 1.0
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x, temb, context):
         resnet = remat_if(ResnetBlock2D, self.remat)
-        x = resnet(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.0")(x, temb)
+        x = resnet(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.0",
+                   conv_algorithm=self.conv_algorithm)(x, temb)
         attention = remat_if(Transformer2DModel, self.remat)
         x = attention(self.heads, self.channels // self.heads, self.transformer_layers, self.groups,
-                      self.use_linear_projection, self.dtype, name="attentions.0")(x, context)
-        return resnet(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.1")(x, temb)
+                      self.use_linear_projection, self.dtype, name="attentions.0", conv_algorithm=self.conv_algorithm)(x, context)
+        return resnet(self.channels, self.groups, self.eps, self.output_scale_factor, self.dtype, name="resnets.1",
+                      conv_algorithm=self.conv_algorithm)(x, temb)
 
 
 class UNet2DConditionModel(nn.Module):
     config: UNetConfig
     dtype: Dtype = jnp.float32
     remat: bool = False  # rematerialise each resnet / transformer block in the backward pass
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, sample: jax.Array, timesteps: jax.Array, encoder_hidden_states: jax.Array) -> jax.Array:
@@ -145,7 +154,7 @@ class UNet2DConditionModel(nn.Module):
         x = sample.astype(self.dtype)
         if cfg.center_input_sample:
             x = 2 * x - 1.0
-        x = conv(widths[0], cfg.conv_in_kernel, dtype=self.dtype, name="conv_in")(x)
+        x = conv(widths[0], cfg.conv_in_kernel, dtype=self.dtype, name="conv_in", algorithm=self.conv_algorithm)(x)
 
         skips = [x]
         for i, block_type in enumerate(cfg.down_block_types):
@@ -153,11 +162,12 @@ class UNet2DConditionModel(nn.Module):
                 widths[i], layers[i], heads[i] if block_type == "CrossAttnDownBlock2D" else None, t_layers[i],
                 groups, eps, add_downsample=i < n_blocks - 1, downsample_padding=cfg.downsample_padding,
                 use_linear_projection=cfg.use_linear_projection, output_scale_factor=cfg.resnet_out_scale_factor,
-                dtype=self.dtype, remat=self.remat, name=f"down_blocks.{i}")(x, temb, context)
+                dtype=self.dtype, remat=self.remat, name=f"down_blocks.{i}", conv_algorithm=self.conv_algorithm)(x, temb, context)
             skips.extend(block_skips)
 
         x = MidBlockCrossAttn(widths[-1], heads[-1], t_layers[-1], groups, eps, cfg.use_linear_projection,
-                              cfg.mid_block_scale_factor, self.dtype, self.remat, name="mid_block")(x, temb, context)
+                              cfg.mid_block_scale_factor, self.dtype, self.remat, name="mid_block",
+                              conv_algorithm=self.conv_algorithm)(x, temb, context)
 
         # diffusers forwards the skip's size to each upsampler when the input size is not a
         # multiple of the overall up factor.
@@ -173,7 +183,7 @@ class UNet2DConditionModel(nn.Module):
                 r_widths[i], n, r_heads[i] if block_type == "CrossAttnUpBlock2D" else None, r_t_layers[i],
                 groups, eps, add_upsample=not is_final, use_linear_projection=cfg.use_linear_projection,
                 output_scale_factor=cfg.resnet_out_scale_factor, dtype=self.dtype, remat=self.remat,
-                name=f"up_blocks.{i}")(x, block_skips, temb, context, size)
+                name=f"up_blocks.{i}", conv_algorithm=self.conv_algorithm)(x, block_skips, temb, context, size)
 
         x = GroupNorm(groups, eps, self.dtype, name="conv_norm_out")(x, silu=True)
-        return conv(cfg.out_channels, cfg.conv_out_kernel, dtype=self.dtype, name="conv_out")(x)
+        return conv(cfg.out_channels, cfg.conv_out_kernel, dtype=self.dtype, name="conv_out", algorithm=self.conv_algorithm)(x)

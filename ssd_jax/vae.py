@@ -20,6 +20,7 @@ from .layers import (
     ResnetBlock2D,
     Upsample2D,
     conv,
+    default_conv_algorithm,
     remat_if,
 )
 
@@ -34,16 +35,19 @@ class VAEMidBlock(nn.Module):
     add_attention: bool = True
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x):
-        x = remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.0")(x)
+        x = remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.0",
+                                                conv_algorithm=self.conv_algorithm)(x)
         if self.add_attention:
             b, h, w, c = x.shape
             attn = Attention(heads=1, dim_head=c, qkv_bias=True, norm_groups=self.groups, norm_eps=VAE_EPS,
                              residual=True, dtype=self.dtype, name="attentions.0")
             x = attn(x.reshape(b, h * w, c)).reshape(b, h, w, c)
-        return remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.1")(x)
+        return remat_if(ResnetBlock2D, self.remat)(self.channels, self.groups, VAE_EPS, dtype=self.dtype, name="resnets.1",
+                                                   conv_algorithm=self.conv_algorithm)(x)
 
 
 class DownEncoderBlock2D(nn.Module):
@@ -53,14 +57,17 @@ class DownEncoderBlock2D(nn.Module):
     add_downsample: bool
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x):
         for j in range(self.num_layers):
             block = remat_if(ResnetBlock2D, self.remat)
-            x = block(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
+            x = block(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}",
+                      conv_algorithm=self.conv_algorithm)(x)
         if self.add_downsample:
-            x = Downsample2D(self.out_channels, padding=0, dtype=self.dtype, name="downsamplers.0")(x)
+            x = Downsample2D(self.out_channels, padding=0, dtype=self.dtype, name="downsamplers.0",
+                             conv_algorithm=self.conv_algorithm)(x)
         return x
 
 
@@ -71,14 +78,16 @@ class UpDecoderBlock2D(nn.Module):
     add_upsample: bool
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x):
         for j in range(self.num_layers):
             block = remat_if(ResnetBlock2D, self.remat)
-            x = block(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}")(x)
+            x = block(self.out_channels, self.groups, VAE_EPS, dtype=self.dtype, name=f"resnets.{j}",
+                      conv_algorithm=self.conv_algorithm)(x)
         if self.add_upsample:
-            x = Upsample2D(self.out_channels, dtype=self.dtype, name="upsamplers.0")(x)
+            x = Upsample2D(self.out_channels, dtype=self.dtype, name="upsamplers.0", conv_algorithm=self.conv_algorithm)(x)
         return x
 
 
@@ -87,18 +96,21 @@ class Encoder(nn.Module):
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, x):
         cfg = self.config
         widths = cfg.block_out_channels
-        x = conv(widths[0], 3, dtype=self.dtype, name="conv_in")(x.astype(self.dtype))
+        x = conv(widths[0], 3, dtype=self.dtype, name="conv_in", algorithm=self.conv_algorithm)(x.astype(self.dtype))
         for i, width in enumerate(widths):
             x = DownEncoderBlock2D(width, cfg.layers_per_block, cfg.norm_num_groups,
-                                   add_downsample=i < len(widths) - 1, dtype=self.dtype, name=f"down_blocks.{i}")(x)
-        x = VAEMidBlock(widths[-1], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype, name="mid_block")(x)
+                                   add_downsample=i < len(widths) - 1, dtype=self.dtype, name=f"down_blocks.{i}",
+                                   conv_algorithm=self.conv_algorithm)(x)
+        x = VAEMidBlock(widths[-1], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype, name="mid_block",
+                        conv_algorithm=self.conv_algorithm)(x)
         x = GroupNorm(cfg.norm_num_groups, VAE_EPS, self.dtype, name="conv_norm_out")(x, silu=True)
-        return conv(2 * cfg.latent_channels, 3, dtype=self.dtype, name="conv_out")(x)
+        return conv(2 * cfg.latent_channels, 3, dtype=self.dtype, name="conv_out", algorithm=self.conv_algorithm)(x)
 
 
 class Decoder(nn.Module):
@@ -111,6 +123,7 @@ class Decoder(nn.Module):
     config: VAEConfig
     dtype: Dtype = jnp.float32
     remat: bool = False
+    conv_algorithm: str = default_conv_algorithm()
 
     @nn.compact
     def __call__(self, z, fusers=None):
@@ -119,17 +132,17 @@ class Decoder(nn.Module):
         if fusers is not None and len(fusers) != len(widths) + 1:
             raise ValueError(f"decoder has {len(widths) + 1} fusion points, got {len(fusers)} fusers")
         fuse = (lambda level, x: fusers[level](x)) if fusers is not None else (lambda level, x: x)
-        x = conv(widths[0], 3, dtype=self.dtype, name="conv_in")(z.astype(self.dtype))
+        x = conv(widths[0], 3, dtype=self.dtype, name="conv_in", algorithm=self.conv_algorithm)(z.astype(self.dtype))
         x = VAEMidBlock(widths[0], cfg.norm_num_groups, cfg.mid_block_add_attention, self.dtype, self.remat,
-                        name="mid_block")(x)
+                        name="mid_block", conv_algorithm=self.conv_algorithm)(x)
         x = fuse(0, x)
         for i, width in enumerate(widths):
             x = UpDecoderBlock2D(width, cfg.layers_per_block + 1, cfg.norm_num_groups,
                                  add_upsample=i < len(widths) - 1, dtype=self.dtype, remat=self.remat,
-                                 name=f"up_blocks.{i}")(x)
+                                 name=f"up_blocks.{i}", conv_algorithm=self.conv_algorithm)(x)
             x = fuse(i + 1, x)
         x = GroupNorm(cfg.norm_num_groups, VAE_EPS, self.dtype, name="conv_norm_out")(x, silu=True)
-        return conv(cfg.out_channels, 3, dtype=self.dtype, name="conv_out")(x)
+        return conv(cfg.out_channels, 3, dtype=self.dtype, name="conv_out", algorithm=self.conv_algorithm)(x)
 
 
 class AutoencoderKL(nn.Module):
@@ -137,15 +150,16 @@ class AutoencoderKL(nn.Module):
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
+    conv_algorithm: str = default_conv_algorithm()
 
     def setup(self):
         cfg = self.config
-        self.encoder = Encoder(cfg, self.dtype)
-        self.decoder = Decoder(cfg, self.dtype)
+        self.encoder = Encoder(cfg, self.dtype, conv_algorithm=self.conv_algorithm)
+        self.decoder = Decoder(cfg, self.dtype, conv_algorithm=self.conv_algorithm)
         if cfg.use_quant_conv:
-            self.quant_conv = conv(2 * cfg.latent_channels, 1, dtype=self.dtype)
+            self.quant_conv = conv(2 * cfg.latent_channels, 1, dtype=self.dtype, algorithm=self.conv_algorithm)
         if cfg.use_post_quant_conv:
-            self.post_quant_conv = conv(cfg.latent_channels, 1, dtype=self.dtype)
+            self.post_quant_conv = conv(cfg.latent_channels, 1, dtype=self.dtype, algorithm=self.conv_algorithm)
 
     def moments(self, x: jax.Array) -> jax.Array:
         """``[B, H, W, 3]`` -> ``[B, H/8, W/8, 2 * latent]`` (mean, logvar) after quant_conv."""

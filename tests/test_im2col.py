@@ -49,8 +49,8 @@ def test_auto_on_cpu_sends_small_maps_to_im2col():
     never take im2col (they convolve what Winograd does not take with lax.conv)."""
     def ops(layer, x, alg):
         params = layer.init(jax.random.PRNGKey(0), x)
-        with winograd.conv_algorithm_scope(alg):
-            jaxpr = str(jax.make_jaxpr(lambda p: layer.apply(p, x))(params))
+        built = layer.clone(conv_general_dilated_cls=winograd.dispatch_class(alg))
+        jaxpr = str(jax.make_jaxpr(lambda p: built.apply(p, x))(params))
         return ("dot_general" in jaxpr, "conv_general_dilated" in jaxpr)
 
     small, strided_small = jnp.zeros((1, 16, 16, 320)), jnp.zeros((1, 32, 32, 256))

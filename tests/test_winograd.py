@@ -8,7 +8,7 @@ import pytest
 from jax import lax
 
 from ssd_jax import winograd
-from ssd_jax.layers import conv
+from ssd_jax.layers import ResnetBlock2D, conv
 
 
 def direct(x, k):
@@ -68,33 +68,50 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
     layer = conv(64, 3, name="conv1")
     params = layer.init(jax.random.PRNGKey(0), x)
     assert set(params["params"]) == {"kernel", "bias"} and params["params"]["kernel"].shape == (3, 3, 64, 64)
-    with winograd.conv_algorithm_scope("direct"):
-        ref = layer.apply(params, x)
-        np.testing.assert_array_equal(ref, direct(x, params["params"]["kernel"]) + params["params"]["bias"])
+    ref = conv(64, 3, name="conv1", algorithm="direct").apply(params, x)
+    np.testing.assert_array_equal(ref, direct(x, params["params"]["kernel"]) + params["params"]["bias"])
     for alg in ("winograd2", "winograd4", "auto"):  # auto on CPU: 64 channels at 32x32 qualify
-        with winograd.conv_algorithm_scope(alg):
-            y = layer.apply(params, x)
+        y = conv(64, 3, name="conv1", algorithm=alg).apply(params, x)
         assert 0 < rel(y, ref) < 5e-5, alg
     # Not eligible -> exactly the direct conv: bf16, stride 2, and small convs under auto.
-    with winograd.conv_algorithm_scope("winograd4"):
-        xb = x.astype(jnp.bfloat16)
-        lb = conv(64, 3, dtype=jnp.bfloat16, name="c")
-        with winograd.conv_algorithm_scope("direct"):
-            want = lb.apply(params, xb)
-        np.testing.assert_array_equal(lb.apply(params, xb), want)
-        strided = conv(8, 3, stride=2)
-        p2 = strided.init(jax.random.PRNGKey(1), x)
-        out = strided.apply(p2, x)
-        with winograd.conv_algorithm_scope("direct"):
-            np.testing.assert_array_equal(out, strided.apply(p2, x))
+    xb = x.astype(jnp.bfloat16)
+    want = conv(64, 3, dtype=jnp.bfloat16, name="c", algorithm="direct").apply(params, xb)
+    np.testing.assert_array_equal(conv(64, 3, dtype=jnp.bfloat16, name="c", algorithm="winograd4").apply(params, xb), want)
+    p2 = conv(8, 3, stride=2).init(jax.random.PRNGKey(1), x)
+    np.testing.assert_array_equal(conv(8, 3, stride=2, algorithm="winograd4").apply(p2, x),
+                                  conv(8, 3, stride=2, algorithm="direct").apply(p2, x))
     small = x[:, :8, :8, :16]
-    l3 = conv(16, 3)
-    p3 = l3.init(jax.random.PRNGKey(2), small)
-    with winograd.conv_algorithm_scope("direct"):
-        want = l3.apply(p3, small)
-    np.testing.assert_array_equal(l3.apply(p3, small), want)  # auto: 8x8x16 stays direct
+    p3 = conv(16, 3).init(jax.random.PRNGKey(2), small)
+    np.testing.assert_array_equal(conv(16, 3, algorithm="auto").apply(p3, small),  # auto: 8x8x16 stays direct
+                                  conv(16, 3, algorithm="direct").apply(p3, small))
     with pytest.raises(ValueError, match="conv algorithm"):
         winograd.set_conv_algorithm("fft")
+    with pytest.raises(ValueError, match="conv algorithm"):
+        conv(16, 3, algorithm="fft")
+
+
+def test_a_built_model_keeps_its_algorithm():
+    """The algorithm is a field of the model, fixed when it is built: the default changed later
+    (set_conv_algorithm, a scope) does not reach a model already built, traced or not."""
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.standard_normal((1, 32, 32, 64)), jnp.float32)
+    with winograd.conv_algorithm_scope("direct"):
+        layer = conv(64, 3)
+        block = ResnetBlock2D(64, 8, 1e-6)
+    assert block.conv_algorithm == "direct"
+    params = layer.init(jax.random.PRNGKey(0), x)
+    bparams = block.init(jax.random.PRNGKey(1), x)
+    want = direct(x, params["params"]["kernel"]) + params["params"]["bias"]
+    fn = jax.jit(lambda p, b: (layer.apply(p, x), block.apply(b, x)))
+    y, by = fn(params, bparams)
+    with winograd.conv_algorithm_scope("winograd4"):
+        y2, by2 = fn(params, bparams)  # cached trace
+        y3, by3 = jax.jit(lambda p, b: (layer.apply(p, x), block.apply(b, x)))(params, bparams)  # a new trace
+    for got in (y, y2, y3):
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(by, by3)
+    jaxpr = str(jax.make_jaxpr(lambda b: ResnetBlock2D(64, 8, 1e-6, conv_algorithm="winograd4").apply(b, x))(bparams))
+    assert "conv_general_dilated" not in jaxpr  # both 3x3 convs on Winograd
 
 
 @pytest.mark.parametrize("shape", [(1, 12, 10, 16), (2, 7, 9, 16)])  # even and odd sizes (partial tiles)
@@ -150,18 +167,18 @@ def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():
     kernel, bias = params["params"]["kernel"], params["params"]["bias"]
     ref = lax.conv_general_dilated(x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) + bias
     for alg in ("auto", "winograd4"):
-        with winograd.conv_algorithm_scope(alg):
-            jaxpr = str(jax.make_jaxpr(lambda p: layer.apply(p, x))(params))
-            assert "dot_general" in jaxpr and "conv_general_dilated" not in jaxpr, alg
-            assert rel(layer.apply(params, x), ref) < 1e-6, alg
-            got = jax.grad(lambda p: jnp.sum(layer.apply(p, x) * w))(params)["params"]["kernel"]
+        la = conv(24, 1, algorithm=alg)
+        jaxpr = str(jax.make_jaxpr(lambda p: la.apply(p, x))(params))
+        assert "dot_general" in jaxpr and "conv_general_dilated" not in jaxpr, alg
+        assert rel(la.apply(params, x), ref) < 1e-6, alg
+        got = jax.grad(lambda p: jnp.sum(la.apply(p, x) * w))(params)["params"]["kernel"]
         want = jax.grad(lambda k: jnp.sum(lax.conv_general_dilated(
             x, k, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")) * w))(kernel)
         assert got.shape == kernel.shape and rel(got, want) < 1e-5, alg
-    with winograd.conv_algorithm_scope("direct"):
-        assert "conv_general_dilated" in str(jax.make_jaxpr(lambda p: layer.apply(p, x))(params))
-        np.testing.assert_array_equal(layer.apply(params, x), ref)
+    ld = conv(24, 1, algorithm="direct")
+    assert "conv_general_dilated" in str(jax.make_jaxpr(lambda p: ld.apply(p, x))(params))
+    np.testing.assert_array_equal(ld.apply(params, x), ref)
     # a Flax 1x1 conv with its default "SAME" padding (D_C's fusion convs) goes the same way
-    fusion = nn.Conv(8, (1, 1), conv_general_dilated=winograd.conv_general_dilated)
+    fusion = nn.Conv(8, (1, 1), conv_general_dilated_cls=winograd.dispatch_class("auto"))
     pf = fusion.init(jax.random.PRNGKey(4), x)
     assert "dot_general" in str(jax.make_jaxpr(lambda p: fusion.apply(p, x))(pf))
