@@ -1,8 +1,9 @@
 """The command-line entry points' CPU settings, which only take effect from a process's start.
 
-Two: the kept heap (``host_malloc``, ``GLIBC_TUNABLES``) and the YNNPACK fusion types
-(``xla_cpu_flags``, ``XLA_FLAGS``). ``reexec_with_cpu_settings`` re-runs the command line once with
-whichever of them is missing.
+Two: the kept heap (``host_malloc``, ``GLIBC_TUNABLES``, which glibc reads only when a process
+starts) and the YNNPACK fusion types (``xla_cpu_flags``, ``XLA_FLAGS``, which XLA reads when JAX
+starts its CPU backend). ``reexec_with_cpu_settings`` sets ``XLA_FLAGS`` in the running process
+when that is all that is missing, and re-runs the command line once when the heap needs it.
 """
 
 from __future__ import annotations
@@ -31,14 +32,26 @@ def cpu_environment(environ: dict, xla_flags: bool = True) -> tuple[dict, list[s
     return env, added
 
 
+def _jax_backend_started() -> bool:
+    """Whether JAX has created a backend in this process (after which ``XLA_FLAGS`` is read)."""
+    bridge = sys.modules.get("jax._src.xla_bridge")
+    return bool(getattr(bridge, "_backends", None))
+
+
 def reexec_with_cpu_settings(xla_flags: bool = True) -> None:
     """At a command-line entry point's start (``if __name__ == "__main__"``, never in a library
-    call): re-run this same command line with the missing CPU settings, or return where none is
-    missing. ``xla_flags=False`` for long-running training: the YNNPACK flags speed up the cached
-    load but slowed the demo's training ~37% (206 -> 283 s). Flushes stdout/stderr first; open
-    files, the working directory and the arguments carry over."""
+    call): apply the missing CPU settings. ``XLA_FLAGS`` alone is set in this process (JAX has not
+    started its backend yet); the kept heap needs a re-run of this same command line, which then
+    gets both. ``xla_flags=False`` for long-running training: the YNNPACK flags speed up the cached
+    load but slowed the demo's training ~37% (206 -> 283 s). Before a re-run stdout/stderr are
+    flushed; open files, the working directory and the arguments carry over."""
     env, added = cpu_environment(dict(os.environ), xla_flags)
     if not added:
+        return
+    if env.get("GLIBC_TUNABLES") == os.environ.get("GLIBC_TUNABLES") and not _jax_backend_started():
+        for line in added:
+            print(f"ssd-jax: using {line}", file=sys.stderr)
+        os.environ.update(env)
         return
     for line in added:
         print(f"ssd-jax: re-running with {line}", file=sys.stderr)

@@ -14,9 +14,9 @@ Measured on this model (2-core x86 CPU, fp32, 256x256 forward):
   and this default (no dots, no sums) the one that starts fast.
 
 ``XLA_FLAGS`` is read once, when JAX starts its CPU backend, so the inference and evaluation
-entry points set it before they start (``cpu_process.reexec_with_cpu_settings``); ``train.run``
-does not (the demo's training ran 37% slower with it). In your own script, export it before
-Python starts.
+entry points set it in their process before that (``cpu_process.reexec_with_cpu_settings``);
+``train.run`` does not (the demo's training ran 37% slower with it). In your own script, set it
+before the first JAX computation.
 """
 
 from __future__ import annotations

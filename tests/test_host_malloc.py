@@ -51,10 +51,10 @@ def test_jax_platform_guess(monkeypatch):
 # mmap threshold (32 MB): by default every call maps and faults it in again.
 PROBE = textwrap.dedent("""
     import json, os, resource, sys
+    import jax, jax.numpy as jnp  # imported, as by the entry points, but no backend started yet
     from ssd_jax import cpu_process
     print(json.dumps({"pid": os.getpid(), "tunables": os.environ.get("GLIBC_TUNABLES")}), flush=True)
     cpu_process.reexec_with_cpu_settings()
-    import jax, jax.numpy as jnp
     f = jax.jit(lambda y, w: jnp.sum((y.T + 1.0) @ w))
     y, w = jnp.ones((4096, 4096)), jnp.ones((4096, 2))
     compiled = f.lower(y, w).compile()
@@ -93,8 +93,8 @@ def test_reexec_keeps_the_heap_and_stops_the_page_faults(tmp_path):
     assert "re-running with GLIBC_TUNABLES=" in stderr and host_malloc.OPT_OUT in stderr
     assert kept["tunables"].startswith(host_malloc.TUNABLES) and kept["argv"] == ["--an", "argument"]
     assert kept["temp_pages"] >= 16384  # the 64 MB temporary
-    (_, _, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})  # re-run for XLA_FLAGS only
-    assert default["tunables"] is None and "re-running with GLIBC_TUNABLES" not in stderr
+    (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})  # XLA_FLAGS only: set in-process
+    assert default["tunables"] is None and "re-running" not in stderr
     # glibc's default faults the temporary in on every call; the kept heap reuses it.
     assert min(default["faults"][1:]) > default["temp_pages"] // 2
     assert max(kept["faults"][1:]) < kept["temp_pages"] // 20
@@ -123,9 +123,9 @@ def test_cpu_environment_adds_each_missing_setting_once():
 
 
 def test_the_ynn_flags_leave_ynnpack_no_dot_or_reduce(tmp_path):
-    (_, _, kept), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})
-    assert "re-running with XLA_FLAGS+=" in stderr and xla_cpu_flags.SETTING in kept["xla_flags"]
-    assert kept["ynn_fusions"] == 0
+    (first, kept), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})  # no re-run: set in this process
+    assert "using XLA_FLAGS+=" in stderr and "re-running" not in stderr and first["pid"] == kept["pid"]
+    assert xla_cpu_flags.SETTING in kept["xla_flags"] and kept["ynn_fusions"] == 0  # and XLA took it
     (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1", xla_cpu_flags.OPT_OUT: "1"})
     assert "re-running" not in stderr and default["xla_flags"] is None
     assert default["ynn_fusions"] >= 1  # XLA's default hands YNNPACK the dot and the sum
