@@ -12,8 +12,12 @@ OWN_LOGGERS = ("ssd_jax", "train", "eval", "convert")
 
 
 def setup_logging(verbose: bool = False, fmt: str = "%(message)s") -> None:
-    """Root logger at WARNING (INFO with ``verbose``); this project's loggers at INFO."""
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format=fmt, force=True)
+    """Root logger at WARNING (INFO with ``verbose``); this project's loggers at INFO. A handler
+    on stderr only where the root logger has none yet (a host program's or pytest's are kept)."""
+    root = logging.getLogger()
+    if not root.handlers:
+        logging.basicConfig(format=fmt)
+    root.setLevel(logging.INFO if verbose else logging.WARNING)
     for name in OWN_LOGGERS:
         logging.getLogger(name).setLevel(logging.INFO)
     if not verbose:
