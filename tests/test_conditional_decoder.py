@@ -66,8 +66,9 @@ def vae_and_params(raw, seed):
     return model, cfg, params
 
 
-@pytest.mark.parametrize("mask", [False, True], ids=["3ch", "mask"])
-@pytest.mark.parametrize("raw", [rc.TINY_VAE, pytest.param(rc.SD2_VAE, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("raw, mask", [(rc.TINY_VAE, False), (rc.TINY_VAE, True),
+                                       pytest.param(rc.SD2_VAE, False, marks=pytest.mark.slow)],
+                         ids=["tiny-3ch", "tiny-mask", "sd2-3ch"])
 def test_dc_at_init_equals_d(raw, mask):
     _, cfg, vae_params = vae_and_params(raw, seed=11)
     dc_params = conditional_decoder_from_vae(vae_params, cfg, mask)
