@@ -133,6 +133,22 @@ def test_condition_variants_convert_export_and_load(tmp_path, capsys):
     assert "3-channel condition" in capsys.readouterr().err
 
 
+def test_conditional_decoder_folder_without_condition_channels_reads_as_the_mask_variant(tmp_path):
+    """A conditional_decoder/config.json written before the key existed is the 4-channel D_C."""
+    from convert.torch_conditional_decoder import TorchConditionalDecoder
+
+    src = tmp_path / "src"
+    make_random_pipeline(src, tiny=True, text_encoder=False, conditional_decoder=True, condition_mask=True, seed=9)
+    cfg_file = src / "conditional_decoder" / "config.json"
+    cfg = json.loads(cfg_file.read_text())
+    assert cfg.pop("condition_channels") == 4
+    cfg_file.write_text(json.dumps(cfg))
+    assert TorchConditionalDecoder.from_pretrained(src / "conditional_decoder").condition_channels == 4
+    assert convert_main(["--src", str(src), "--out", str(tmp_path / "ckpt"), "--text-embedding",
+                         str(src / "text_embedding.npy")]) == 0
+    assert load_checkpoint(tmp_path / "ckpt")[1].condition_mask
+
+
 def test_checkpoint_of_version_1_loads_as_the_mask_variant(tmp_path):
     """Checkpoints written before the 3-channel condition (meta version 1, no condition_mask) load
     as the mask variant, and their untrained D_C still counts as the plain decoder (e2e-ls)."""
