@@ -10,8 +10,8 @@ import argparse
 import sys
 
 from ssd_jax.checkpoint import CheckpointError
-from ssd_jax.cli_logging import setup_logging
 from ssd_jax.configs import ConfigError
+from ssd_jax.runtime.cli_logging import setup_logging
 
 from .pipeline_folder import export_pipeline, import_pipeline
 from .safetensors_io import CheckpointFormatError
@@ -19,7 +19,7 @@ from .text_embedding import EmbeddingError
 from .weights import CheckpointMismatchError
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m convert", description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--src", help="diffusers pipeline folder (vae/, unet/, scheduler/, ...)")
@@ -32,6 +32,11 @@ def main(argv=None) -> int:
                         "the paper's condition); a conditional_decoder/ folder brings its own")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose)
     try:

@@ -14,7 +14,7 @@ from typing import Mapping
 import numpy as np
 
 from ssd_jax.configs import UNetConfig, VAEConfig, config_from_dict
-from ssd_jax.modeling import param_shapes
+from ssd_jax.models.build import param_shapes
 
 from .safetensors_io import find_weights, read_config, write_model_folder
 from .weights import check_params, flax_to_torch, torch_to_flax

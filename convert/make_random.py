@@ -103,7 +103,7 @@ def write_demo_inputs(folder: Path, h: int = 240, w: int = 320, n_points: int = 
     np.save(folder / "sparse.npy", sparse.reshape(h, w))
 
 
-def main(argv=None) -> int:
+def build_parser():
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m convert.make_random", description=__doc__.split("\n\n")[0])
@@ -114,6 +114,11 @@ def main(argv=None) -> int:
     p.add_argument("--conditional-decoder", action="store_true", help="also write a random torch D_C")
     p.add_argument("--condition-mask", action="store_true",
                    help="that D_C takes the 4-channel condition (C x3 + validity mask) instead of the paper's 3")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     if args.out.exists() and any(args.out.iterdir()):
         raise SystemExit(f"error: {args.out} exists and is not empty")

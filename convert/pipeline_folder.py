@@ -17,14 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax.checkpoint import SSDConfig, load_checkpoint, save_checkpoint
-from ssd_jax.conditional_decoder import (
+from ssd_jax.checkpoint import load_checkpoint, save_checkpoint
+from ssd_jax.configs import SchedulerConfig, SSDConfig, VAEConfig
+from ssd_jax.models.conditional_decoder import (
     condition_channels,
     conditional_decoder_from_vae,
     conditional_decoder_shapes,
 )
-from ssd_jax.configs import VAEConfig
-from ssd_jax.scheduler import SchedulerConfig
+from ssd_jax.params import inference_params, vae_params
+from ssd_jax.runtime.folders import publish_folder, recover, staging_path
 
 from .diffusers_models import load_model, save_model
 from .safetensors_io import CheckpointFormatError, find_weights, read_config, write_model_folder
@@ -101,8 +102,7 @@ def import_pipeline(src: str | Path, out: str | Path, text_embedding: str | Path
         log.info("no conditional_decoder/: D_C initialised from the VAE (equals D until fine-tuned), "
                  "%d-channel condition", condition_channels(mask))
     config = SSDConfig(vae_cfg, unet_cfg, scheduler, condition_mask=mask)
-    params = {"vae_encoder": {"encoder": vae["encoder"], **({"quant_conv": vae["quant_conv"]} if "quant_conv" in vae else {})},
-              "unet": unet, "conditional_decoder": dc, "text_embedding": emb}
+    params = inference_params(vae, unet, dc, emb)
     return save_checkpoint(out, params, config, overwrite=overwrite, decoder_is_vae=from_vae)
 
 
@@ -110,18 +110,15 @@ def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = F
     """ssd-jax checkpoint -> diffusers-style folder (vae/, unet/, scheduler/, conditional_decoder/
     in the torch reference format, text_embedding.npy)."""
     out = Path(out)
+    recover(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it")
+        raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it (only what the export "
+                              "writes is replaced: vae/, unet/, scheduler/, conditional_decoder/, text_embedding.npy, "
+                              "model_index.json)")
     params, config = load_checkpoint(checkpoint)
-    dc = params["conditional_decoder"]
-    vae = {"encoder": params["vae_encoder"]["encoder"], "decoder": dc["decoder"]}
-    for k in ("quant_conv",):
-        if k in params["vae_encoder"]:
-            vae[k] = params["vae_encoder"][k]
-    if "post_quant_conv" in dc:
-        vae["post_quant_conv"] = dc["post_quant_conv"]
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
+    dc, vae = params["conditional_decoder"], vae_params(params)
+    tmp = staging_path(out)
+    if tmp.exists():  # a killed export's
         shutil.rmtree(tmp)
     save_model(tmp / "vae", config.vae, vae)
     save_model(tmp / "unet", config.unet, params["unet"])
@@ -137,7 +134,4 @@ def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = F
         "_class_name": "MarigoldSSDPipeline", "vae": ["diffusers", "AutoencoderKL"],
         "unet": ["diffusers", "UNet2DConditionModel"], "scheduler": ["diffusers", "DDIMScheduler"],
         "conditional_decoder": ["ssd_jax", DC_CLASS]}, indent=2))
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
-    return out
+    return publish_folder(tmp, out)

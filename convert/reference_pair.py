@@ -11,10 +11,10 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
-from ssd_jax.checkpoint import SSDConfig
-from ssd_jax.conditional_decoder import condition_channels, conditional_decoder_shapes
-from ssd_jax.configs import config_from_dict
-from ssd_jax.modeling import param_shapes
+from ssd_jax.configs import SSDConfig, config_from_dict
+from ssd_jax.models.build import param_shapes
+from ssd_jax.models.conditional_decoder import condition_channels, conditional_decoder_shapes
+from ssd_jax.params import inference_params
 
 from .torch_conditional_decoder import TorchConditionalDecoder
 from .torch_models import build_diffusers_model, randomize_vectors_, state_dict_numpy
@@ -49,8 +49,7 @@ def flax_params_of(ref: TorchSSD, config: SSDConfig) -> dict:
     dc_p = torch_to_flax(state_dict_numpy(ref.decoder), conditional_decoder_shapes(config.vae, config.condition_mask),
                          what="conditional decoder")
     emb = ref.text_embedding[0].detach().cpu().numpy().copy()
-    return {"vae_encoder": {"encoder": vae_p["encoder"], "quant_conv": vae_p["quant_conv"]}, "unet": unet_p,
-            "conditional_decoder": dc_p, "text_embedding": emb}
+    return inference_params(vae_p, unet_p, dc_p, emb)
 
 
 def reference_pair(vae_config: Mapping, unet_config: Mapping, seed: int = 0,

@@ -1,6 +1,6 @@
 """torch reference of the conditional decoder D_C, built from diffusers' blocks (NCHW).
 
-Same architecture and parameter names as ``ssd_jax.conditional_decoder`` (see its docstring for
+Same architecture and parameter names as ``ssd_jax.models.conditional_decoder`` (see its docstring for
 the design), so a D_C trained in either framework moves to the other with ``convert.weights``.
 On disk (``conditional_decoder/`` of a pipeline folder): ``config.json`` ({"_class_name":
 "ConditionalDecoder", "vae": <AutoencoderKL config>, "condition_channels": 3 or 4}) and

@@ -8,7 +8,7 @@ from .torch_pipeline import TorchSSD
 
 
 def torch_loss(ref: TorchSSD, batch) -> torch.Tensor:
-    """The loss of ``ssd_jax.training.loss_fn`` written with torch ops (GT-percentile normalisation,
+    """The loss of ``ssd_jax.training.step.loss_fn`` written with torch ops (GT-percentile normalisation,
     L1 on valid GT). ``batch``: numpy ``rgb [B, H, W, 3]`` in [-1, 1], ``depth [B, H, W]`` metres,
     ``valid`` / ``sparse [B, H, W]`` bool. E runs without gradient (frozen)."""
     depth, valid = torch.from_numpy(batch["depth"]), torch.from_numpy(batch["valid"])

@@ -1,6 +1,6 @@
 """Check that a ported model computes what diffusers computes.
 
-    python -m convert.verify --src DIR [--size 64x96] [--tol 1e-4]
+    python -m convert.verify --src DIR [--size 96x64] [--tol 1e-4]
     python -m convert.verify --make-random DIR [--tiny]   # write random-weight models, then check
 
 DIR is a diffusers model folder (``AutoencoderKL`` or ``UNet2DConditionModel``) or a pipeline
@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ssd_jax.sizes import format_size, parse_size
+
 
 def _rel(a, b) -> float:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
@@ -31,7 +33,7 @@ def verify_vae(folder: Path, size: tuple[int, int]) -> dict[str, float]:
     import torch
     from diffusers import AutoencoderKL as TorchVAE
 
-    from ssd_jax.modeling import build_module
+    from ssd_jax.models.build import build_module
 
     from .diffusers_models import load_model
     from .torch_models import to_nchw, to_nhwc
@@ -55,7 +57,7 @@ def verify_unet(folder: Path, size: tuple[int, int]) -> dict[str, float]:
     import torch
     from diffusers import UNet2DConditionModel as TorchUNet
 
-    from ssd_jax.modeling import build_module
+    from ssd_jax.models.build import build_module
 
     from .diffusers_models import load_model
     from .torch_models import to_nchw, to_nhwc
@@ -103,20 +105,24 @@ def _models_in(folder: Path) -> list[tuple[str, Path]]:
     return found
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m convert.verify", description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--src", type=Path, help="diffusers model or pipeline folder")
     src.add_argument("--make-random", type=Path, metavar="DIR", help="write random-weight SD2 VAE + Marigold UNet here first")
     p.add_argument("--tiny", action="store_true", help="with --make-random: tiny configs instead of the full ones")
-    p.add_argument("--size", default="64x96", help="image size HxW (multiples of 8); default 64x96")
+    p.add_argument("--size", default="96x64", help="image size WxH, multiples of 8 (default: %(default)s)")
     p.add_argument("--tol", type=float, default=1e-4, help="max |jax - torch| / max |torch| allowed (default: %(default)s)")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     try:
-        size = tuple(int(s) for s in args.size.lower().split("x"))
-        assert len(size) == 2 and all(s > 0 and s % 8 == 0 for s in size)
-    except (ValueError, AssertionError):
-        p.error(f"--size must be HxW with multiples of 8, got {args.size!r}")
+        size = parse_size(args.size, multiple=8)
+    except ValueError as e:
+        p.error(f"--size: {e}")
     jax.config.update("jax_default_matmul_precision", "highest")
     folder = args.src
     if args.make_random:
@@ -133,7 +139,7 @@ def main(argv=None) -> int:
             print(f"skip {path}: {name} is not a model ssd_jax ports")
             continue
         for k, v in errs.items():
-            print(f"{name} {path.name} {size[0]}x{size[1]} {k}: max|jax-torch|/max|torch| = {v:.2e}")
+            print(f"{name} {path.name} {format_size(size)} {k}: max|jax-torch|/max|torch| = {v:.2e}")
         print(f"  ({time.perf_counter() - t0:.0f} s)")
         worst = max([worst, *errs.values()])
     ok = worst <= args.tol

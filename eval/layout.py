@@ -4,7 +4,7 @@
     DIR/rgb/<name>.png       uint8 RGB
     DIR/sparse/<name>.npy    [H, W] float32 metres, 0 = missing (the benchmark's condition)
     DIR/gt/<name>.npy        [H, W] float32 metres, 0 = missing; [h, w] where the protocol scores on
-                             another grid (NYUv2, paper protocol: 228x304 for 480x640 images)
+                             another grid (NYUv2, paper protocol: 304x228 for 640x480 images)
     DIR/intrinsics/<name>.txt  optional 3x3 camera matrix
 """
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ssd_jax.interpolation import barycentric_interpolate
+from ssd_jax.depth.interpolation import barycentric_interpolate
 
 
 class Interpolation:
@@ -23,8 +23,8 @@ class SSD:
 
     def __init__(self, checkpoint: str | Path, dtype: str = "float32", processing_resolution: int = 768,
                  processing_hw: tuple[int, int] | None = None, method: str = "ssd"):
-        from ssd_jax import compile_cache
         from ssd_jax.pipeline import Pipeline
+        from ssd_jax.runtime import compile_cache
 
         compile_cache.enable()
         self.pipeline = Pipeline.from_checkpoint(checkpoint, dtype=dtype, processing_resolution=processing_resolution,

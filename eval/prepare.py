@@ -20,7 +20,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ssd_jax.cli_logging import setup_logging
+from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.sizes import parse_size
 
 from . import datasets
 from .layout import LayoutError, LayoutWriter
@@ -33,7 +34,10 @@ EXPECTED_COUNT = {"nyu": 654, "scannet": 745, "ibims": 100, "void150": 800, "voi
 
 def samples(name: str, src: Path | None, args):
     if name == "synthetic":
-        h, w = (int(x) for x in args.size.lower().split("x"))
+        try:
+            h, w = parse_size(args.size)
+        except ValueError as e:
+            raise SystemExit(f"error: --size: {e}") from None
         return datasets.synthetic(args.count, (h, w), args.num_points or 500)
     if src is None:
         raise SystemExit(f"error: --src is required for --dataset {name}")
@@ -52,7 +56,7 @@ def samples(name: str, src: Path | None, args):
     return datasets.ddad(src)
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m eval.prepare", description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", required=True, choices=sorted(TABLE), help="which benchmark the release is")
     ap.add_argument("--protocol", default=DEFAULT, choices=PROTOCOLS,
@@ -62,9 +66,14 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, required=True, help="new folder for the common layout")
     ap.add_argument("--split", type=Path, help="ScanNet: the frame list (lines 'sceneXXXX_XX/frame')")
     ap.add_argument("--num-points", type=int, help="points sampled from GT (ScanNet 500, iBims-1 1000, synthetic 500)")
-    ap.add_argument("--count", type=int, default=16, help="synthetic: number of scenes")
-    ap.add_argument("--size", default="240x320", help="synthetic: height x width (default: %(default)s)")
+    ap.add_argument("--count", type=int, default=16, help="synthetic: number of scenes (default: %(default)s)")
+    ap.add_argument("--size", default="320x240", help="synthetic: image size WxH (default: %(default)s)")
     ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     setup_logging(args.verbose)
 

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from ssd_jax.sizes import format_size
+
 PROTOCOLS = ("paper", "marigold-dc")
 DEFAULT = "paper"
 
@@ -43,7 +45,7 @@ class Protocol:
 
     name: str
     processing_resolution: int = 0  # longer side; 0 = the image's own size
-    processing_size: tuple[int, int] | None = None  # an explicit size instead (DDAD: 480x768)
+    processing_size: tuple[int, int] | None = None  # (H, W), an explicit size instead (DDAD: (480, 768), i.e. 768x480)
     eval_resize: tuple[int, int] | None = None  # the prediction resized to this before scoring
     eval_crop: tuple[int, int, int, int] | None = None  # then cropped: top, left, height, width
     description: str = ""
@@ -86,7 +88,8 @@ class Protocol:
         if self.eval_crop is not None:
             top, left, h, w = self.eval_crop
             if top + h > pred.shape[0] or left + w > pred.shape[1]:
-                raise ProtocolError(f"cannot crop {h}x{w} at ({top}, {left}) from a {pred.shape[0]}x{pred.shape[1]} prediction")
+                raise ProtocolError(f"cannot crop {w}x{h} at (top {top}, left {left}) from a "
+                                    f"{format_size(pred.shape)} prediction")
             pred = pred[top:top + h, left:left + w]
         return pred
 
@@ -97,8 +100,8 @@ class Protocol:
         GT pixel was made from (undoing the crop, then the resize)."""
         sparse_gt = np.asarray(sparse_gt, np.float32)
         if sparse_gt.shape != self.gt_size(image_hw):
-            raise ProtocolError(f"points on a {sparse_gt.shape[0]}x{sparse_gt.shape[1]} grid, but the {self.name} "
-                                f"protocol scores at {self.gt_size(image_hw)}")
+            raise ProtocolError(f"points on a {format_size(sparse_gt.shape)} grid, but the {self.name} "
+                                f"protocol scores at {format_size(self.gt_size(image_hw))}")
         if sparse_gt.shape == tuple(image_hw):
             return sparse_gt
         top, left = self.eval_crop[:2] if self.eval_crop is not None else (0, 0)

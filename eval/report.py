@@ -129,13 +129,18 @@ def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | 
     return text
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m eval.report", description=__doc__.split("\n")[0])
     ap.add_argument("folders", nargs="+", type=Path, help="eval.run --out folders")
     ap.add_argument("--out", required=True, type=Path, help="folder for report.md and the sweep plots")
     ap.add_argument("--paper-row", action="append", default=[], metavar="NAME=KEY",
                     help="compare the run named NAME with the paper's row KEY (keys: see eval/paper_results.json, "
                          "e.g. ssd-low-density); repeatable")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     paper = load_paper_results()
     rows = {}

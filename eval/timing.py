@@ -20,8 +20,8 @@ the call. ``--train`` times one optimizer step (forward + backward + AdamW updat
 the same way; with ``--train-alone`` each timed step runs in a fresh process of its own, JAX and
 torch in turns, for models whose two optimizer states do not fit in memory side by side.
 Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
-malloc settings (``ssd_jax.host_malloc``) and the YNNPACK fusion flags
-(``ssd_jax.xla_cpu_flags``), which both workers inherit; ``SSD_JAX_DEFAULT_MALLOC=1`` and
+malloc settings (``ssd_jax.runtime.host_malloc``) and the YNNPACK fusion flags
+(``ssd_jax.runtime.xla_cpu_flags``), which both workers inherit; ``SSD_JAX_DEFAULT_MALLOC=1`` and
 ``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
 """
 
@@ -37,21 +37,19 @@ import tempfile
 import time
 from pathlib import Path
 
-from ssd_jax import cpu_process, host_malloc, xla_cpu_flags
+from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
+from ssd_jax.sizes import parse_size
 
 from . import timing_workers
 from .timing_runners import model_configs
 
 
 def _sizes(text: str) -> list[tuple[int, int]]:
-    """'640x480,256x256' (W x H, as the paper writes resolutions) -> [(H, W), ...]."""
-    out = []
-    for item in text.split(","):
-        w, h = (int(v) for v in item.lower().split("x"))
-        if h % 8 or w % 8:
-            raise SystemExit(f"error: size {item} must be a multiple of 8 on both sides (the processing grid)")
-        out.append((h, w))
-    return out
+    """'640x480,256x256' (WxH) -> [(H, W), ...]; multiples of 8 (the processing grid)."""
+    try:
+        return [parse_size(item, multiple=8) for item in text.split(",")]
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 def interleave(runners: list, warmup: int, repeats: int, cpu: bool) -> None:
@@ -69,22 +67,17 @@ def compile_probe(h: int, w: int, unet: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from ssd_jax import compile_cache
-    from ssd_jax.checkpoint import SSDConfig
-    from ssd_jax.conditional_decoder import conditional_decoder_shapes
-    from ssd_jax.configs import config_from_dict
-    from ssd_jax.modeling import param_shapes
-    from ssd_jax.pipeline import SSDModel
+    from ssd_jax.configs import SSDConfig, config_from_dict
+    from ssd_jax.model import SSDModel
+    from ssd_jax.params import inference_param_shapes
+    from ssd_jax.runtime import compile_cache
 
     t_start = time.perf_counter()
     compile_cache.enable()
     vae_raw, unet_raw = model_configs(unet)
     vae_cfg, unet_cfg = config_from_dict(vae_raw), config_from_dict(unet_raw)
     config = SSDConfig(vae_cfg, unet_cfg)
-    vae = param_shapes(vae_cfg)
-    params = {"vae_encoder": {"encoder": vae["encoder"], "quant_conv": vae["quant_conv"]},
-              "unet": param_shapes(unet_cfg), "conditional_decoder": conditional_decoder_shapes(vae_cfg),
-              "text_embedding": jax.ShapeDtypeStruct((77, config.text_embedding_dim), jnp.float32)}
+    params = inference_param_shapes(config)
     rgb = jax.ShapeDtypeStruct((1, h, w, 3), jnp.float32)
     sp, va = jax.ShapeDtypeStruct((1, h, w), jnp.float32), jax.ShapeDtypeStruct((1, h, w), jnp.bool_)
     t0 = time.perf_counter()
@@ -244,18 +237,19 @@ def remote(worker, built: tuple[str, dict | None]) -> tuple[timing_workers.Remot
     return timing_workers.RemoteRunner(name, None, worker=worker), info
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m eval.timing", description=__doc__.split("\n")[0])
-    ap.add_argument("--sizes", help="W x H list (default: 256x256,640x480 on CPU; 640x480,1216x352,768x480,256x256 on GPU)")
+    ap.add_argument("--sizes", help="WxH list (default: 256x256,640x480 on CPU; 640x480,1216x352,768x480,256x256 on GPU)")
     ap.add_argument("--dtypes", help="float32,bfloat16 (default: float32 on CPU, both on GPU)")
-    ap.add_argument("--batch-sizes", default="1", help="e.g. 1,2,4: images/s at each batch size")
+    ap.add_argument("--batch-sizes", default="1", help="e.g. 1,2,4: images/s at each batch size (default: %(default)s)")
     ap.add_argument("--warmup", type=int, default=2,
                     help="untimed calls per runner before the timed ones (default 2: on CPU, JAX's second "
                          "forward call still ran ~45%% slower than the later ones)")
     ap.add_argument("--repeats", type=int, help="timed calls per runner (default 3 on CPU, 20 on GPU)")
     ap.add_argument("--unet", choices=["full", "half", "tiny"], default="full",
-                    help="forward: the UNet (half = half width; tiny = the test configs, a smoke run)")
-    ap.add_argument("--torch-layouts", default="nchw,channels_last")
+                    help="forward: the UNet (half = half width; tiny = the test configs, a smoke run; default: %(default)s)")
+    ap.add_argument("--torch-layouts", default="nchw,channels_last",
+                    help="torch memory formats to time, comma-separated (default: %(default)s)")
     ap.add_argument("--no-torch", action="store_true", help="JAX only")
     ap.add_argument("--one-process", action="store_true",
                     help="run JAX and torch in this one process instead of a worker process each")
@@ -265,8 +259,8 @@ def main(argv=None) -> int:
                          "also for --second-process's two processes")
     ap.add_argument("--no-forward", action="store_true", help="skip the forward benchmark")
     ap.add_argument("--train", action="store_true", help="also time one optimizer step")
-    ap.add_argument("--train-size", default="256x256")
-    ap.add_argument("--train-batch", type=int, default=1)
+    ap.add_argument("--train-size", default="256x256", help="train step: image size WxH (default: %(default)s)")
+    ap.add_argument("--train-batch", type=int, default=1, help="train step: batch size (default: %(default)s)")
     ap.add_argument("--train-unet", choices=["full", "half", "tiny"],
                     help="default: half on CPU (two full optimizer states do not fit in 24 GB side by side; "
                          "--train-alone runs the full one), full on GPU")
@@ -278,14 +272,20 @@ def main(argv=None) -> int:
     ap.add_argument("--second-process", action="store_true", help="compile time in a fresh process, cold vs cached")
     ap.add_argument("--compile-probe", metavar="WxH", help=argparse.SUPPRESS)
     ap.add_argument("--conv", choices=["auto", "direct", "winograd2", "winograd4"], default="auto",
-                    help="JAX 3x3 conv algorithm (ssd_jax.winograd; auto = Winograd F(4x4,3x3) for large fp32 convs on CPU)")
-    ap.add_argument("--json", type=Path, default=Path("timing.json"))
+                    help="conv algorithm (ssd_jax.ops.conv_dispatch; auto: Winograd F(4x4,3x3) for large fp32 convs "
+                         "on CPU; default: %(default)s)")
+    ap.add_argument("--json", type=Path, default=Path("timing.json"), help="the report to write (default: %(default)s)")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
 
     if args.compile_probe:
-        from ssd_jax import winograd
+        from ssd_jax.ops import conv_dispatch
 
-        winograd.set_conv_algorithm(args.conv)
+        conv_dispatch.set_conv_algorithm(args.conv)
         (h, w), = _sizes(args.compile_probe)
         print(json.dumps(compile_probe(h, w, args.unet)))
         return 0

@@ -188,7 +188,7 @@ def jax_device_peak():
 def jax_forward(params, config, dtype: str, b: int, h: int, w: int) -> tuple[Runner, dict]:
     import jax.numpy as jnp
 
-    from ssd_jax.pipeline import SSDModel
+    from ssd_jax.model import SSDModel
 
     model, direct = SSDModel(config, dtype), SSDModel(config, dtype, conv_algorithm="direct")
     rgb, sparse, valid = (jnp.asarray(x) for x in forward_inputs(b, h, w))
@@ -247,9 +247,10 @@ def jax_train(params, config, dtype: str, remat: bool, batch: dict, keep_params:
     copies them first (the caller's ``params`` stay usable, e.g. for a forward runner)."""
     import jax.numpy as jnp
 
-    from ssd_jax.optim import make_optimizer
-    from ssd_jax.pipeline import SSDModel
-    from ssd_jax.training import make_train_step, split_params
+    from ssd_jax.model import SSDModel
+    from ssd_jax.params import split_params
+    from ssd_jax.training.optim import make_optimizer
+    from ssd_jax.training.step import make_train_step
 
     model = SSDModel(config, dtype, remat)
     tx = make_optimizer(PAPER_OPTIM)

@@ -40,9 +40,10 @@ def configure_jax(state: dict, conv: str, env_keys: list) -> dict:
     of ``env_keys`` as this worker sees them."""
     import jax
 
-    from ssd_jax import compile_cache, winograd
+    from ssd_jax.ops import conv_dispatch
+    from ssd_jax.runtime import compile_cache
 
-    winograd.set_conv_algorithm(conv)
+    conv_dispatch.set_conv_algorithm(conv)
     compile_cache.enable()
     return {"jax_backend": jax.default_backend(), "device": str(jax.devices()[0].device_kind),
             "jax": jax.__version__, "jax_conv_algorithm": conv,

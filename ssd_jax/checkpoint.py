@@ -2,8 +2,7 @@
 embedding and the scheduler constants.
 
 Layout (an Orbax composite checkpoint directory):
-- ``params``: ``{"vae_encoder": {encoder, quant_conv}, "unet": ..., "conditional_decoder": ...,
-  "text_embedding": [77, D]}`` float32;
+- ``params``: the inference params tree (:mod:`ssd_jax.params`), float32;
 - ``meta`` (JSON): ``{"format": "ssd-jax", "version": 2, "config": SSDConfig.to_dict(),
   "decoder_is_vae": bool}``. ``decoder_is_vae``: D_C's decoder is the VAE's own (a fresh
   conversion), so the plain VAE decoder can be run from it (the E2E + LS baseline).
@@ -13,64 +12,25 @@ Version 1 checkpoints (written before the 3-channel condition) load as the mask 
 
 from __future__ import annotations
 
-import dataclasses
 import json
+import shutil
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import jax
 import numpy as np
 
-from .conditional_decoder import has_condition_mask
-from .configs import ConfigError, UNetConfig, VAEConfig
-from .scheduler import SchedulerConfig
+from .configs import SSDConfig
+from .models.conditional_decoder import has_condition_mask
+from .params import GROUPS, missing_groups
+from .runtime.folders import publish_folder, recover, staging_path
 
 FORMAT, VERSION = "ssd-jax", 2
 READABLE_VERSIONS = (1, 2)
-PARAM_GROUPS = ("vae_encoder", "unet", "conditional_decoder", "text_embedding")
 
 
 class CheckpointError(ValueError):
     """A path is not an ssd-jax checkpoint, or is incomplete."""
-
-
-@dataclasses.dataclass(frozen=True)
-class SSDConfig:
-    """Everything besides the params that defines a Marigold-SSD model."""
-
-    vae: VAEConfig
-    unet: UNetConfig
-    scheduler: SchedulerConfig = SchedulerConfig()
-    timestep: int = 999
-    # D_C's condition: C replicated to 3 channels (the paper), or with a 4th validity-mask channel.
-    condition_mask: bool = False
-
-    def __post_init__(self):
-        if self.unet.in_channels != 2 * self.vae.latent_channels:
-            raise ConfigError(f"UNet in_channels={self.unet.in_channels} but Marigold feeds concat(image latent, "
-                              f"depth latent) = {2 * self.vae.latent_channels} channels")
-        if self.unet.out_channels != self.vae.latent_channels:
-            raise ConfigError(f"UNet out_channels={self.unet.out_channels} != VAE latent_channels={self.vae.latent_channels}")
-        self.scheduler.alpha_bar(self.timestep)  # range check
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"vae": self.vae.to_diffusers(), "unet": self.unet.to_diffusers(),
-                "scheduler": self.scheduler.to_dict(), "timestep": self.timestep,
-                "condition_mask": self.condition_mask}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> SSDConfig:
-        """``condition_mask`` absent (configs written before the 3-channel condition): True."""
-        mask = d.get("condition_mask", True)
-        if not isinstance(mask, bool):
-            raise ConfigError(f"condition_mask must be true or false, got {mask!r}")
-        return cls(VAEConfig.from_diffusers(d["vae"]), UNetConfig.from_diffusers(d["unet"]),
-                   SchedulerConfig.from_diffusers(d["scheduler"]), int(d["timestep"]), mask)
-
-    @property
-    def text_embedding_dim(self) -> int:
-        return self.unet.cross_attention_dim_tuple[0]
 
 
 def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwrite: bool = False,
@@ -79,23 +39,30 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     ``decoder_is_vae``: D_C was initialised from the VAE and not trained (see the module docstring).
 
     Orbax writes to a temporary directory and renames it when complete, so an interrupted save
-    never leaves a checkpoint that loads.
+    never leaves a checkpoint that loads. Replacing one builds the new copy beside it and then
+    replaces only the entries the save writes (``ssd_jax.runtime.folders``): other files stay, and
+    the old copy is whole until the new one is in place.
     """
     import orbax.checkpoint as ocp
 
     path = Path(path).resolve()
-    missing = [g for g in PARAM_GROUPS if g not in params]
+    missing = missing_groups(params)
     if missing:
         raise CheckpointError(f"params lack the group(s) {missing}")
+    recover(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
-    tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in PARAM_GROUPS})
+    target = staging_path(path) if path.exists() else path  # the old copy stays whole until the new one is
+    if target != path and target.exists():  # a killed save's
+        shutil.rmtree(target)
+    tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in GROUPS})
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"the conditional decoder's params do not match condition_mask={config.condition_mask}")
     meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict(), "decoder_is_vae": bool(decoder_is_vae)}
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
-        ckpt.save(path, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)),
-                  force=overwrite)
+        ckpt.save(target, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
+    if target != path:
+        publish_folder(target, path)  # replaces only what the save wrote; a user's other files stay
     return path
 
 
@@ -144,7 +111,7 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
         restored = ckpt.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
     params = restored["params"]
-    missing = [g for g in PARAM_GROUPS if g not in params]
+    missing = missing_groups(params)
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks the param group(s) {missing}")
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:

@@ -1,4 +1,6 @@
-"""Typed configs for the SD2 VAE and the Marigold UNet, built from diffusers ``config.json`` dicts.
+"""Every model config in one place, typed and built from diffusers ``config.json`` dicts:
+:class:`VAEConfig` (SD2 VAE), :class:`UNetConfig` (Marigold UNet), :class:`SchedulerConfig` (the
+single step's constants) and :class:`SSDConfig` (the whole Marigold-SSD model).
 
 Every key of a diffusers config is either implemented (stored in a field), pure metadata
 (ignored on purpose, listed in ``_METADATA_KEYS``) or refused: a key or value the Flax modules do
@@ -12,6 +14,8 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 # Keys diffusers writes that do not change the computation.
 _METADATA_KEYS = frozenset({"_class_name", "_diffusers_version", "_name_or_path", "_use_default_values"})
@@ -238,3 +242,112 @@ def load_config(path: str | Path) -> VAEConfig | UNetConfig:
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path} is not valid JSON: {e}") from None
     return config_from_dict(raw)
+
+
+# --------------------------------------------------------------------------------------------
+# The scheduler: the diffusion constants the single step needs, from a diffusers
+# ``scheduler_config.json`` (Marigold-E2E: DDIM-style, ``scaled_linear`` betas 0.00085..0.012 over 1000
+# steps, ``v_prediction``; the single step runs at t = 999 from x_T = 0).
+
+PREDICTION_TYPES = ("v_prediction", "epsilon", "sample")
+# Keys that only matter for multi-step sampling, not for x0 at one fixed timestep.
+_SAMPLING_ONLY = frozenset({
+    "_class_name", "_diffusers_version", "_use_default_values", "clip_sample", "clip_sample_range", "set_alpha_to_one",
+    "steps_offset",
+    "timestep_spacing", "thresholding", "dynamic_thresholding_ratio", "sample_max_value", "skip_prk_steps",
+    "interpolation_type", "use_karras_sigmas", "timestep_type", "variance_type", "final_sigmas_type",
+    "algorithm_type", "solver_order", "solver_type", "lower_order_final", "euler_at_final",
+    "use_exponential_sigmas", "use_beta_sigmas", "use_lu_lambdas", "lambda_min_clipped", "sigma_min",
+    "sigma_max", "original_inference_steps", "rescale_betas_zero_snr_applied",
+})
+
+
+@dataclasses.dataclass(frozen=True)
+class SchedulerConfig:
+    num_train_timesteps: int = 1000
+    beta_start: float = 0.00085
+    beta_end: float = 0.012
+    beta_schedule: str = "scaled_linear"
+    prediction_type: str = "v_prediction"
+
+    def __post_init__(self):
+        if self.beta_schedule not in ("scaled_linear", "linear"):
+            raise ConfigError(f"scheduler beta_schedule={self.beta_schedule!r} is not implemented "
+                              "(supported: 'scaled_linear', 'linear')")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ConfigError(f"scheduler prediction_type={self.prediction_type!r} is not supported "
+                              f"(supported: {', '.join(PREDICTION_TYPES)})")
+
+    @classmethod
+    def from_diffusers(cls, raw: Mapping[str, Any]) -> SchedulerConfig:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for key, value in raw.items():
+            if key in fields:
+                kwargs[key] = value
+            elif key == "trained_betas" and value is not None:
+                raise ConfigError("scheduler trained_betas is not implemented")
+            elif key == "rescale_betas_zero_snr" and value:
+                raise ConfigError("scheduler rescale_betas_zero_snr=True is not implemented")
+            elif key not in _SAMPLING_ONLY and key not in ("trained_betas", "rescale_betas_zero_snr"):
+                raise ConfigError(f"scheduler config option {key!r} is unknown to ssd_jax")
+        return cls(**kwargs)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def alphas_cumprod(self) -> np.ndarray:
+        """``abar_t`` for t = 0..N-1 (float64), as diffusers computes it."""
+        n = self.num_train_timesteps
+        if self.beta_schedule == "scaled_linear":
+            betas = np.linspace(self.beta_start ** 0.5, self.beta_end ** 0.5, n, dtype=np.float64) ** 2
+        else:
+            betas = np.linspace(self.beta_start, self.beta_end, n, dtype=np.float64)
+        return np.cumprod(1.0 - betas)
+
+    def alpha_bar(self, t: int) -> float:
+        if not 0 <= t < self.num_train_timesteps:
+            raise ValueError(f"timestep {t} outside [0, {self.num_train_timesteps})")
+        return float(self.alphas_cumprod()[t])
+
+
+# --------------------------------------------------------------------------------------------
+# The whole model
+
+
+@dataclasses.dataclass(frozen=True)
+class SSDConfig:
+    """Everything besides the params that defines a Marigold-SSD model."""
+
+    vae: VAEConfig
+    unet: UNetConfig
+    scheduler: SchedulerConfig = SchedulerConfig()
+    timestep: int = 999
+    # D_C's condition: C replicated to 3 channels (the paper), or with a 4th validity-mask channel.
+    condition_mask: bool = False
+
+    def __post_init__(self):
+        if self.unet.in_channels != 2 * self.vae.latent_channels:
+            raise ConfigError(f"UNet in_channels={self.unet.in_channels} but Marigold feeds concat(image latent, "
+                              f"depth latent) = {2 * self.vae.latent_channels} channels")
+        if self.unet.out_channels != self.vae.latent_channels:
+            raise ConfigError(f"UNet out_channels={self.unet.out_channels} != VAE latent_channels={self.vae.latent_channels}")
+        self.scheduler.alpha_bar(self.timestep)  # range check
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"vae": self.vae.to_diffusers(), "unet": self.unet.to_diffusers(),
+                "scheduler": self.scheduler.to_dict(), "timestep": self.timestep,
+                "condition_mask": self.condition_mask}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> SSDConfig:
+        """``condition_mask`` absent (configs written before the 3-channel condition): True."""
+        mask = d.get("condition_mask", True)
+        if not isinstance(mask, bool):
+            raise ConfigError(f"condition_mask must be true or false, got {mask!r}")
+        return cls(VAEConfig.from_diffusers(d["vae"]), UNetConfig.from_diffusers(d["unet"]),
+                   SchedulerConfig.from_diffusers(d["scheduler"]), int(d["timestep"]), mask)
+
+    @property
+    def text_embedding_dim(self) -> int:
+        return self.unet.cross_attention_dim_tuple[0]

@@ -4,7 +4,10 @@
         [--processing-resolution N] [--vis DEPTH.png] [--dtype float32|bfloat16] [--method ssd|e2e-ls]
 
 Folder mode: ``--image DIR --sparse DIR --out DIR [--vis DIR]`` pairs ``DIR/name.png`` (or
-.jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and ``VIS/name.png``).
+.jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and ``VIS/name.png``); a sample
+that fails is named and the rest go on (exit 1). An output that is an input is refused; an
+existing one needs ``--force`` (or, folder mode, ``--skip-existing`` to continue a run). Outputs
+are written whole or not at all (a temporary file, renamed).
 SPARSE is ``[H, W]`` float metres, 0 where missing; the output is float32 ``[H, W]`` metres at
 the image's resolution.
 """
@@ -12,37 +15,91 @@ the image's resolution.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import cpu_process
-from .cli_logging import setup_logging
+from .runtime import cpu_process
+from .runtime.cli_logging import setup_logging
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
-def _pairs(image: Path, sparse: Path, out: Path, vis: Path | None):
+class UsageError(Exception):
+    """A command line that cannot run as given; the message says why."""
+
+
+def _npy(path: Path) -> Path:
+    """The file ``np.save`` writes for ``path`` (it appends ``.npy`` when missing)."""
+    return path if path.suffix == ".npy" else path.with_name(path.name + ".npy")
+
+
+def _pairs(image: Path, sparse: Path, out: Path, vis: Path | None) -> list[tuple[Path, Path, Path, Path | None]]:
+    """(image, sparse, depth .npy, PNG or None) per sample; nothing is created or written."""
     if image.is_dir():
         if not sparse.is_dir():
-            raise SystemExit(f"error: --image is a folder, so --sparse must be one too ({sparse} is not)")
+            raise UsageError(f"--image is a folder, so --sparse must be one too ({sparse} is not)")
+        if out.exists() and not out.is_dir():
+            raise UsageError(f"--image is a folder, so --out must be one too ({out} is a file)")
         images = sorted(p for p in image.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not images:
-            raise SystemExit(f"error: no .png/.jpg images in {image}")
-        missing = [p.name for p in images if not (sparse / f"{p.stem}.npy").is_file()]
-        if missing:
-            raise SystemExit(f"error: no sparse map {sparse}/<name>.npy for {len(missing)} image(s), e.g. {missing[:3]}")
-        out.mkdir(parents=True, exist_ok=True)
-        if vis:
-            vis.mkdir(parents=True, exist_ok=True)
+            raise UsageError(f"no .png/.jpg images in {image}")
         return [(p, sparse / f"{p.stem}.npy", out / f"{p.stem}.npy", vis / f"{p.stem}.png" if vis else None)
                 for p in images]
-    return [(image, sparse, out, vis)]
+    if not image.is_file():
+        raise UsageError(f"image file {image} does not exist")
+    if not sparse.is_file():
+        raise UsageError(f"sparse depth file {sparse} does not exist")
+    if out.is_dir():
+        raise UsageError(f"--out {out} is a folder; give the .npy file to write (a folder --out needs a folder --image)")
+    if vis is not None and vis.is_dir():
+        raise UsageError(f"--vis {vis} is a folder; give the .png file to write")
+    return [(image, sparse, _npy(out), vis)]
 
 
-def main(argv=None) -> int:
+def _check_outputs(pairs, inputs: list[Path], force: bool, skip_existing: bool) -> list:
+    """Refuse an output that is an input; an existing output needs ``--force`` (or, to continue
+    a folder run, ``--skip-existing``: its samples are left out). Returns the samples to run."""
+    protected = {p.resolve() for p in inputs}
+    for image, sparse, out, vis in pairs:
+        protected.update({image.resolve(), sparse.resolve()})
+    todo = []
+    for sample in pairs:
+        outputs = [o for o in sample[2:] if o is not None]
+        for o in outputs:
+            if o.resolve() in protected:
+                raise UsageError(f"{o} is an input; it will not be overwritten (choose another --out/--vis)")
+        existing = [o for o in outputs if o.exists()]
+        if existing and skip_existing and all(o.exists() for o in outputs):
+            continue
+        if existing and not force:
+            raise UsageError(f"{existing[0]} exists; pass --force to replace it"
+                             + (" or --skip-existing to continue a folder run" if len(pairs) > 1 else ""))
+        todo.append(sample)
+    return todo
+
+
+def _write_npy(path: Path, array: np.ndarray) -> None:
+    with open(path, "wb") as f:  # a file object: np.save does not append .npy to it
+        np.save(f, array, allow_pickle=False)
+
+
+def _save_atomic(path: Path, write) -> None:
+    """Write through a temporary file in the same folder, renamed at the end: an interrupted
+    write never leaves a truncated output, and an old output stays whole until then."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.partial")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ssd_jax.infer", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, type=Path, help="an ssd-jax inference checkpoint (python -m convert)")
     p.add_argument("--image", required=True, type=Path, help="image file or folder")
@@ -55,39 +112,64 @@ def main(argv=None) -> int:
     p.add_argument("--method", choices=("ssd", "e2e-ls"), default="ssd",
                    help="ssd: Marigold-SSD (default); e2e-ls: the plain VAE decoder without the condition, then "
                         "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint)")
+    p.add_argument("--force", action="store_true", help="replace existing outputs (never an input)")
+    p.add_argument("--skip-existing", action="store_true",
+                   help="folder mode: leave out the samples whose outputs exist (to continue a run)")
     p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
+    return p
+
+
+def main(argv=None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose, "%(levelname)s: %(message)s")
 
-    from . import compile_cache
     from .checkpoint import CheckpointError
+    from .runtime import compile_cache
 
     compile_cache.enable()
+    from .depth.visualize import save_depth_png
     from .pipeline import InputError, Pipeline
-    from .visualize import save_depth_png
 
+    try:
+        if args.processing_resolution < 0:
+            raise UsageError(f"--processing-resolution must be >= 0 (0 = native), got {args.processing_resolution}")
+        pairs = _pairs(args.image, args.sparse, args.out, args.vis)
+        todo = _check_outputs(pairs, [args.checkpoint], args.force, args.skip_existing)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if len(todo) < len(pairs):
+        print(f"{len(pairs) - len(todo)} of {len(pairs)} sample(s) already have their outputs: skipped")
+    if not todo:
+        return 0
     try:
         pipe = Pipeline.from_checkpoint(args.checkpoint, dtype=args.dtype,
                                         processing_resolution=args.processing_resolution, method=args.method)
     except CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    pairs = _pairs(args.image, args.sparse, args.out, args.vis)
     failures = 0
-    for image, sparse, out, vis in pairs:
+    for image, sparse, out, vis in todo:
         t0 = time.perf_counter()
         try:
             depth = pipe(image, sparse)
         except InputError as e:
-            print(f"error: {image.name}: {e}", file=sys.stderr)
+            print(f"error: {image}: {e}", file=sys.stderr)
             failures += 1
             continue
-        out.parent.mkdir(parents=True, exist_ok=True)
-        np.save(out, depth)
+        if not np.all(np.isfinite(depth)):
+            print(f"error: {image}: the prediction has {int((~np.isfinite(depth)).sum())} non-finite pixel(s); "
+                  "nothing written", file=sys.stderr)
+            failures += 1
+            continue
+        _save_atomic(out, lambda f: _write_npy(f, depth))
         if vis:
-            save_depth_png(vis, depth)
-        print(f"{image.name}: {depth.shape[0]}x{depth.shape[1]} depth {np.nanmin(depth):.3f}..{np.nanmax(depth):.3f} m "
+            _save_atomic(vis, lambda f: save_depth_png(f, depth))
+        print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "
               f"-> {out} ({time.perf_counter() - t0:.2f} s)")
+    if failures:
+        print(f"{failures} of {len(todo)} sample(s) failed (named above)", file=sys.stderr)
     return 1 if failures else 0
 
 

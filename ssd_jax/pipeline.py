@@ -1,16 +1,8 @@
-"""Marigold-SSD inference: RGB + sparse depth -> dense metric depth in one jitted forward pass.
+"""The user-facing inference API: ``Pipeline.from_checkpoint(path)(image, sparse) -> depth``.
 
-Pure, jittable pieces:
-- :meth:`SSDModel.relative_depth` ``(params, rgb [B,H,W,3] in [-1,1], cond [B,H,W,3|4]) -> [B,H,W]``
-  in [-1, 1]: ``m = E(rgb) * s``; UNet on ``concat(m, 0)`` at t = 999 with the empty-prompt
-  embedding; ``x0 = sqrt(abar) x_t - sqrt(1 - abar) v``; ``D_C(x0 / s, cond)``; channel mean; clip.
-- :meth:`SSDModel.predict` adds the condition normalisation, the resize back to the input
-  resolution and the least-squares metric fit. ``method="e2e-ls"`` is the paper's single-step
-  baseline (Table 2, Marigold-E2E + LS): the plain VAE decoder, no condition, then the same fit.
-
-:class:`Pipeline` is the user-facing API: ``Pipeline.from_checkpoint(path)(image, sparse) -> depth``
-with Marigold's processing resolution (longer side to N, bilinear + antialias, edge padding to a
-multiple of 8) and input checks.
+Host side (numpy) around :class:`ssd_jax.model.SSDModel`'s jitted forward: input checks,
+Marigold's processing resolution (longer side to N, bilinear + antialias, edge padding to a
+multiple of 8) and the sparse points moved onto that grid.
 """
 
 from __future__ import annotations
@@ -27,103 +19,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import winograd
-from .align import align
-from .checkpoint import CheckpointError, SSDConfig, decoder_is_vae, load_checkpoint
-from .conditional_decoder import ConditionalDecoder, condition_input
-from .normalize import normalize_depth
-from .scheduler import predicted_x0
-from .unet import UNet2DConditionModel
-from .vae import AutoencoderKL
+from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint
+from .configs import SSDConfig
+from .model import METHODS, SSDModel
+from .sizes import format_size
 
 log = logging.getLogger(__name__)
 DEFAULT_PROCESSING_RESOLUTION = 768
 LATENT_FACTOR = 8
-METHODS = ("ssd", "e2e-ls")  # Marigold-SSD; Marigold-E2E + least squares (the plain decoder D)
 
 
 class InputError(ValueError):
     """An image or sparse depth map that the pipeline cannot use; the message names the problem."""
-
-
-class SSDModel:
-    """The three networks and the single-step constants; methods are pure functions of params."""
-
-    def __init__(self, config: SSDConfig, dtype: Any = jnp.float32, remat: bool = False,
-                 conv_algorithm: str | None = None):
-        """``remat``: rematerialise UNet and D_C blocks in the backward pass (training memory).
-        ``conv_algorithm``: ``ssd_jax.winograd.ALGORITHMS``; None: the default now
-        (``SSD_JAX_CONV`` or ``set_conv_algorithm``). It is fixed for this model's functions."""
-        self.config = config
-        self.dtype = jnp.dtype(dtype)
-        self.conv_algorithm = winograd.check_algorithm(conv_algorithm or winograd.conv_algorithm())
-        conv = self.conv_algorithm
-        self.vae = AutoencoderKL(config.vae, self.dtype, conv_algorithm=conv)
-        self.unet = UNet2DConditionModel(config.unet, self.dtype, remat, conv_algorithm=conv)
-        self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask, conv_algorithm=conv)
-        self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
-        self.scaling = config.vae.scaling_factor
-
-    def condition(self, normalised: jax.Array, valid: jax.Array) -> jax.Array:
-        """``[B, H, W]`` normalised sparse depth + validity -> D_C's condition in the model's variant."""
-        return condition_input(normalised, valid, self.config.condition_mask).astype(self.dtype)
-
-    def encode_rgb(self, params: Mapping, rgb: jax.Array) -> jax.Array:
-        """``[B, H, W, 3]`` in [-1, 1] -> scaled latent ``[B, H/8, W/8, 4]`` (posterior mean * s)."""
-        return self.vae.apply({"params": params["vae_encoder"]}, rgb, method=AutoencoderKL.encode) * self.scaling
-
-    def denoise(self, params: Mapping, rgb_latent: jax.Array) -> jax.Array:
-        """Single step from x_T = 0: scaled depth latent x0 ``[B, h, w, 4]``."""
-        x_t = jnp.zeros_like(rgb_latent)
-        emb = jnp.asarray(params["text_embedding"]).reshape((1,) + tuple(params["text_embedding"].shape[-2:]))
-        emb = jnp.broadcast_to(emb, (rgb_latent.shape[0],) + emb.shape[1:])
-        out = self.unet.apply({"params": params["unet"]}, jnp.concatenate([rgb_latent, x_t], axis=-1),
-                              jnp.full((rgb_latent.shape[0],), self.config.timestep), emb)
-        return predicted_x0(out.astype(jnp.float32), x_t.astype(jnp.float32), self.alpha_bar,
-                            self.config.scheduler.prediction_type)
-
-    def decode(self, params: Mapping, x0: jax.Array, cond: jax.Array) -> jax.Array:
-        """Scaled depth latent + condition ``[B, H, W, 3|4]`` -> relative depth ``[B, H, W]`` in [-1, 1]."""
-        img = self.decoder.apply({"params": params["conditional_decoder"]}, x0 / self.scaling, cond)
-        return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
-
-    def decode_plain(self, params: Mapping, x0: jax.Array) -> jax.Array:
-        """Scaled depth latent -> relative depth ``[B, H, W]`` through the plain VAE decoder D, run
-        from D_C's ``post_quant_conv`` + ``decoder`` params (D itself when D_C is untrained)."""
-        dc = params["conditional_decoder"]
-        vae_params = {k: dc[k] for k in ("decoder", "post_quant_conv") if k in dc}
-        img = self.vae.apply({"params": vae_params}, x0 / self.scaling, method=AutoencoderKL.decode)
-        return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
-
-    def relative_depth(self, params: Mapping, rgb: jax.Array, cond: jax.Array | None, method: str = "ssd") -> jax.Array:
-        x0 = self.denoise(params, self.encode_rgb(params, rgb))
-        if method == "e2e-ls":
-            return self.decode_plain(params, x0)
-        if method != "ssd":
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-        return self.decode(params, x0, cond)
-
-    def predict(self, params: Mapping, rgb: jax.Array, sparse_proc: jax.Array, valid_proc: jax.Array,
-                sparse: jax.Array, valid: jax.Array, crop: tuple[int, int] | None = None, method: str = "ssd"):
-        """Full forward.
-
-        rgb ``[B, Hp, Wp, 3]`` in [-1, 1] (processing grid, padded to a multiple of 8);
-        sparse_proc/valid_proc ``[B, Hp, Wp]`` the sparse metres moved onto that grid;
-        sparse/valid ``[B, H, W]`` the original sparse metres (the fit happens there);
-        crop: the unpadded processing size; method: ``"ssd"`` or ``"e2e-ls"`` (no condition).
-        Returns ``(depth [B, H, W] metres, relative [B, H, W] in [-1, 1], degenerate [B] bool)``.
-        """
-        cond = None
-        if method == "ssd":
-            norm, _, _ = normalize_depth(sparse_proc, valid_proc)
-            cond = self.condition(norm, valid_proc)
-        rel = self.relative_depth(params, rgb, cond, method)
-        if crop is not None:
-            rel = rel[:, : crop[0], : crop[1]]
-        if rel.shape[1:] != sparse.shape[1:]:
-            rel = jax.image.resize(rel, (rel.shape[0],) + tuple(sparse.shape[1:]), "linear", antialias=False)
-        depth, degenerate = align(rel, sparse, valid)
-        return depth, rel, degenerate
 
 
 # --------------------------------------------------------------------------------------------
@@ -148,11 +55,16 @@ def prepare_image(image: Any) -> np.ndarray:
     if isinstance(image, (str, Path)):
         from PIL import Image
 
-        if not Path(image).is_file():
-            raise InputError(f"image file {image} does not exist")
-        image = Image.open(image)
+        path = Path(image)
+        if not path.is_file():
+            raise InputError(f"image file {path} does not exist")
+        try:
+            image = Image.open(path)
+            image.load()
+        except (OSError, ValueError) as e:  # PIL.UnidentifiedImageError is an OSError; so is truncation
+            raise InputError(f"image file {path} is not a readable image ({e})") from None
     if hasattr(image, "convert") and hasattr(image, "mode"):  # PIL
-        image = np.asarray(image.convert("RGB"))
+        image = _pil_to_uint8_rgb(image)
     arr = np.asarray(image)
     if arr.ndim == 2:
         arr = np.repeat(arr[..., None], 3, axis=-1)
@@ -173,22 +85,38 @@ def prepare_image(image: Any) -> np.ndarray:
     raise InputError(f"image dtype {arr.dtype} not supported (uint8, or float in [0, 1])")
 
 
+def _pil_to_uint8_rgb(image) -> np.ndarray:
+    """A PIL image -> ``[H, W, 3]`` uint8. 16-bit greyscale (PNG mode ``I;16``/``I``) is scaled
+    to 8 bit (/257), not clipped, as ``convert("RGB")`` would."""
+    if image.mode.startswith("I;16") or image.mode == "I":
+        arr = np.asarray(image).astype(np.float64)
+        arr = np.clip(np.round(np.clip(arr, 0, 65535) / 257.0), 0, 255).astype(np.uint8)
+        return np.repeat(arr[..., None], 3, axis=-1)
+    return np.asarray(image.convert("RGB"))
+
+
 def prepare_sparse(sparse: Any, hw: tuple[int, int], min_points: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """``[H, W]`` metres, 0 = missing -> (float32 depth with invalid set to 0, valid bool).
 
     NaN, inf and negative values are treated as missing, with a warning giving their count.
     """
     if isinstance(sparse, (str, Path)):
-        if not Path(sparse).is_file():
-            raise InputError(f"sparse depth file {sparse} does not exist")
-        sparse = np.load(sparse)
+        path = Path(sparse)
+        if not path.is_file():
+            raise InputError(f"sparse depth file {path} does not exist")
+        try:
+            sparse = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            raise InputError(f"sparse depth file {path} is not a .npy array ({e})") from None
+        if not isinstance(sparse, np.ndarray):  # an .npz archive
+            raise InputError(f"sparse depth file {path} is an .npz archive, not one .npy array")
     arr = np.asarray(sparse)
     if arr.ndim == 3 and arr.shape[-1] == 1:
         arr = arr[..., 0]
     if arr.ndim != 2:
         raise InputError(f"sparse depth must be [H, W] metres, got shape {arr.shape}")
     if tuple(arr.shape) != tuple(hw):
-        raise InputError(f"sparse depth is {arr.shape[0]}x{arr.shape[1]} but the image is {hw[0]}x{hw[1]}: "
+        raise InputError(f"sparse depth is {format_size(arr.shape)} but the image is {format_size(hw)}: "
                          "they must have the same size")
     if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
         raise InputError(f"sparse depth dtype {arr.dtype} not supported")
@@ -275,7 +203,7 @@ class Pipeline:
 
     def predict(self, image: Any, sparse: Any, processing_resolution: int | None = None,
                 processing_hw: tuple[int, int] | None = None) -> Prediction:
-        """``processing_hw``: an explicit (H, W) processing size (e.g. DDAD's 480x768) instead of
+        """``processing_hw``: an explicit (H, W) processing size (e.g. DDAD's (480, 768), 768x480) instead of
         the longer side to ``processing_resolution``."""
         rgb = prepare_image(image)
         h, w = rgb.shape[:2]
@@ -283,7 +211,7 @@ class Pipeline:
         if processing_hw is not None:
             size = (int(processing_hw[0]), int(processing_hw[1]))
             if min(size) < 1:
-                raise InputError(f"processing size must be positive, got {size[0]}x{size[1]}")
+                raise InputError(f"processing size must be positive, got {format_size(size)}")
         else:
             res = self.processing_resolution if processing_resolution is None else processing_resolution
             size = processing_size(h, w, res)

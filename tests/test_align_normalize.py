@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from ssd_jax.align import align, fit_scale_shift
-from ssd_jax.normalize import normalize_depth, percentile_range
+from ssd_jax.depth.align import align, fit_scale_shift
+from ssd_jax.depth.normalize import normalize_depth, percentile_range
 
 rng = np.random.default_rng(0)
 

@@ -21,3 +21,25 @@ def test_verify_rejects_a_non_model_folder(tmp_path):
 
     with pytest.raises(SystemExit, match="neither a diffusers model folder"):
         main(["--src", str(tmp_path)])
+
+
+CLIS = ["ssd_jax.infer", "convert.__main__", "convert.verify", "convert.make_random", "train.run", "train.data.check",
+        "eval.prepare", "eval.run", "eval.report", "eval.timing"]
+
+
+@pytest.mark.parametrize("name", CLIS)
+def test_every_option_says_what_it_does_and_its_default(name):
+    import argparse
+    import importlib
+
+    parser = importlib.import_module(name).build_parser()
+    problems = []
+    for a in parser._actions:
+        if isinstance(a, argparse._HelpAction) or a.help == argparse.SUPPRESS:
+            continue
+        opt = "/".join(a.option_strings) or a.dest
+        if not a.help:
+            problems.append(f"{opt}: no help")
+        elif a.default not in (None, False, [], argparse.SUPPRESS) and not a.required and "default" not in a.help:
+            problems.append(f"{opt}: its default {a.default!r} is not in the help")
+    assert not problems, problems

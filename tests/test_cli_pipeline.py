@@ -109,7 +109,7 @@ def test_condition_variants_convert_export_and_load(tmp_path, capsys):
     """The paper's 3-channel condition is the default; --condition-mask opts into the 4-channel one;
     a conditional_decoder/ folder brings its own (config.json condition_channels) and a conflicting
     flag is refused; both variants export and come back identical."""
-    from ssd_jax.conditional_decoder import has_condition_mask
+    from ssd_jax.models.conditional_decoder import has_condition_mask
 
     src = tmp_path / "src"
     make_random_pipeline(src, tiny=True, seed=7)
@@ -219,7 +219,7 @@ def _sparse(h, w, density=0.1, seed=1):
 
 def test_bad_inputs_named(pipe):
     img = np.zeros((20, 30, 3), np.uint8)
-    with pytest.raises(InputError, match="sparse depth is 20x31 but the image is 20x30"):
+    with pytest.raises(InputError, match="sparse depth is 31x20 but the image is 30x20"):
         pipe(img, np.zeros((20, 31), np.float32))
     with pytest.raises(InputError, match="0 valid point"):
         pipe(img, np.zeros((20, 30), np.float32))
@@ -259,3 +259,79 @@ def test_grayscale_rgba_and_odd_sizes(pipe):
     gray = rgb[..., 0]
     np.testing.assert_array_equal(pipe(gray, sp), pipe(np.repeat(gray[..., None], 3, -1), sp))
     np.testing.assert_allclose(pipe(rgb.astype(np.float32) / 255, sp), base, atol=1e-4)
+
+
+def test_infer_never_overwrites_an_input_or_an_unforced_output(setup, tmp_path, capsys):
+    d = setup
+    img, sp = d / "imgs" / "a.png", d / "sparse" / "a.npy"
+    before = sp.read_bytes(), img.read_bytes()
+    base = ["--checkpoint", str(d / "ckpt"), "--processing-resolution", "32"]
+    for extra in (["--image", str(img), "--sparse", str(sp), "--out", str(sp)],
+                  ["--image", str(img), "--sparse", str(sp), "--out", str(tmp_path / "o.npy"), "--vis", str(img)],
+                  ["--image", str(d / "imgs"), "--sparse", str(d / "sparse"), "--out", str(d / "sparse")]):
+        assert infer_main(base + extra + ["--force"]) == 2
+        assert "is an input; it will not be overwritten" in capsys.readouterr().err
+    assert (sp.read_bytes(), img.read_bytes()) == before and not (tmp_path / "o.npy").exists()
+
+    # --out without .npy: the path written is the path printed.
+    assert infer_main(base + ["--image", str(img), "--sparse", str(sp), "--out", str(tmp_path / "x")]) == 0
+    assert f"-> {tmp_path / 'x.npy'} (" in capsys.readouterr().out and (tmp_path / "x.npy").is_file()
+    # An existing output needs --force; a folder is not a file.
+    mine = tmp_path / "mine.npy"
+    mine.write_bytes(b"the user's file")
+    assert infer_main(base + ["--image", str(img), "--sparse", str(sp), "--out", str(mine)]) == 2
+    assert "mine.npy exists; pass --force" in capsys.readouterr().err and mine.read_bytes() == b"the user's file"
+    assert infer_main(base + ["--image", str(img), "--sparse", str(sp), "--out", str(mine), "--force"]) == 0
+    assert np.load(mine).shape == (30, 45)
+    assert infer_main(base + ["--image", str(img), "--sparse", str(sp), "--out", str(tmp_path)]) == 2
+    assert "is a folder" in capsys.readouterr().err
+    assert not list(tmp_path.glob(".*.partial"))
+
+
+def test_infer_folder_mode_goes_on_past_a_bad_sample_and_continues_a_run(setup, tmp_path, capsys):
+    d = setup
+    imgs, sparse = tmp_path / "imgs", tmp_path / "sparse"
+    imgs.mkdir(), sparse.mkdir()
+    for name in ("a", "b"):
+        (imgs / f"{name}.png").write_bytes((d / "imgs" / f"{name}.png").read_bytes())
+    (sparse / "a.npy").write_bytes((d / "sparse" / "a.npy").read_bytes())
+    (sparse / "b.npy").write_text("not an array")  # unreadable
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(imgs / "c.png")  # no sparse map at all
+    args = ["--checkpoint", str(d / "ckpt"), "--image", str(imgs), "--sparse", str(sparse), "--out", str(tmp_path / "out"),
+            "--processing-resolution", "32"]
+    assert infer_main(args) == 1
+    captured = capsys.readouterr()
+    assert f"error: {imgs / 'c.png'}: sparse depth file {sparse / 'c.npy'} does not exist" in captured.err
+    assert f"{imgs / 'b.png'}:" in captured.err and "2 of 3 sample(s) failed" in captured.err
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npy"]
+    written = (tmp_path / "out" / "a.npy").stat().st_mtime_ns
+    assert infer_main(args) == 2 and "a.npy exists; pass --force to replace it or --skip-existing" in capsys.readouterr().err
+    assert infer_main(args + ["--skip-existing"]) == 1
+    assert "1 of 3 sample(s) already have their outputs: skipped" in capsys.readouterr().out
+    assert (tmp_path / "out" / "a.npy").stat().st_mtime_ns == written
+
+
+def test_bad_files_are_named_and_16_bit_images_are_scaled(pipe, tmp_path):
+    from ssd_jax.pipeline import prepare_image
+
+    sp = _sparse(20, 30)
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "text.png").write_text("not an image")
+    for bad in ("empty.png", "text.png"):
+        with pytest.raises(InputError, match=f"image file {tmp_path / bad} is not a readable image"):
+            pipe(tmp_path / bad, sp)
+    Image.fromarray(np.zeros((20, 30, 3), np.uint8)).save(tmp_path / "img.png")
+    np.save(tmp_path / "sp.npy", sp)
+    for bad in ("img.png", "empty.png"):  # an image given as the sparse map
+        with pytest.raises(InputError, match=f"sparse depth file {tmp_path / bad} is not a .npy array"):
+            pipe(tmp_path / "img.png", tmp_path / bad)
+    np.savez(tmp_path / "both.npz", a=sp, b=sp)
+    with pytest.raises(InputError, match="an .npz archive"):
+        pipe(tmp_path / "img.png", tmp_path / "both.npz")
+    # 16-bit greyscale PNG: scaled by 1/257 (convert("RGB") would clip everything above 255 to white).
+    grey16 = np.linspace(0, 65535, 20 * 30).reshape(20, 30).astype(np.uint16)
+    Image.fromarray(grey16).save(tmp_path / "g16.png")
+    got = prepare_image(tmp_path / "g16.png")
+    want = np.round(grey16 / 257.0).astype(np.uint8).astype(np.float32) / 127.5 - 1.0
+    np.testing.assert_array_equal(got[..., 0], want)
+    assert np.array_equal(got[..., 0], got[..., 2]) and 0.4 < float((got > 0).mean()) < 0.6

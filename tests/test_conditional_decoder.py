@@ -17,7 +17,9 @@ from convert.torch_models import (
     to_nhwc,
 )
 from convert.weights import torch_to_flax
-from ssd_jax.conditional_decoder import (
+from ssd_jax.configs import config_from_dict
+from ssd_jax.models.build import build_module, param_shapes
+from ssd_jax.models.conditional_decoder import (
     ConditionalDecoder,
     condition_channels,
     condition_input,
@@ -25,8 +27,6 @@ from ssd_jax.conditional_decoder import (
     has_condition_mask,
     with_condition_mask,
 )
-from ssd_jax.configs import config_from_dict
-from ssd_jax.modeling import build_module, param_shapes
 
 pytestmark = pytest.mark.parity
 
@@ -180,9 +180,9 @@ def test_dc_matches_torch_reference_full():
     """The paper's 3-channel D_C at the full SD2 config. With direct convolutions (torch's algorithm)
     <= 1e-5; with the CPU default (Winograd F(4x4, 3x3), im2col) its fp32 rounding adds up to ~1.2e-5
     (measured), bounded at 2e-5."""
-    from ssd_jax import winograd
+    from ssd_jax.ops import conv_dispatch
 
-    with winograd.conv_algorithm_scope("direct"):  # one size: each is a full-config compile
+    with conv_dispatch.conv_algorithm_scope("direct"):  # one size: each is a full-config compile
         direct = check_dc_vs_torch(rc.SD2_VAE, [(8, 12)], seed=14)
     auto = check_dc_vs_torch(rc.SD2_VAE, [(8, 8), (8, 12)], seed=14)
     print("D_C full SD2 rel err (3-channel condition): direct", direct, "auto", auto)

@@ -22,7 +22,7 @@ from convert.torch_models import (
 )
 from convert.weights import CheckpointMismatchError, flax_to_torch, torch_to_flax
 from ssd_jax.configs import ConfigError
-from ssd_jax.modeling import build_module, param_shapes
+from ssd_jax.models.build import build_module, param_shapes
 
 WEIGHTS = "diffusion_pytorch_model.safetensors"
 

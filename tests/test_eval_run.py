@@ -14,8 +14,8 @@ from eval.prepare import main as prepare_main
 from eval.report import main as report_main
 from eval.results import summarize
 from eval.run import main as run_main
-from ssd_jax.interpolation import barycentric_interpolate
-from ssd_jax.metrics import mae_rmse
+from ssd_jax.depth.interpolation import barycentric_interpolate
+from ssd_jax.depth.metrics import mae_rmse
 
 pytestmark = pytest.mark.cli
 
@@ -71,7 +71,7 @@ def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("eval")
     make_random_pipeline(d / "src", tiny=True, conditional_decoder=True)
     assert convert_main(["--src", str(d / "src"), "--out", str(d / "ckpt")]) == 0
-    assert prepare_main(["--dataset", "synthetic", "--out", str(d / "data"), "--count", "4", "--size", "48x64"]) == 0
+    assert prepare_main(["--dataset", "synthetic", "--out", str(d / "data"), "--count", "4", "--size", "64x48"]) == 0
     return d
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from ssd_jax import cpu_process, host_malloc, xla_cpu_flags
+from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,7 +52,7 @@ def test_jax_platform_guess(monkeypatch):
 PROBE = textwrap.dedent("""
     import json, os, resource, sys
     import jax, jax.numpy as jnp  # imported, as by the entry points, but no backend started yet
-    from ssd_jax import cpu_process
+    from ssd_jax.runtime import cpu_process
     print(json.dumps({"pid": os.getpid(), "tunables": os.environ.get("GLIBC_TUNABLES")}), flush=True)
     cpu_process.reexec_with_cpu_settings()
     f = jax.jit(lambda y, w: jnp.sum((y.T + 1.0) @ w))

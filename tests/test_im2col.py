@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from jax import lax
 
-from ssd_jax import winograd
-from ssd_jax.im2col import im2col_conv
-from ssd_jax.layers import conv
+from ssd_jax.models.layers import conv
+from ssd_jax.ops import conv_dispatch
+from ssd_jax.ops.im2col import im2col_conv
 
 
 def rel(a, b):
@@ -49,7 +49,7 @@ def test_auto_on_cpu_sends_small_maps_to_im2col():
     never take im2col (they convolve what Winograd does not take with lax.conv)."""
     def ops(layer, x, alg):
         params = layer.init(jax.random.PRNGKey(0), x)
-        built = layer.clone(conv_general_dilated_cls=winograd.dispatch_class(alg))
+        built = layer.clone(conv_general_dilated_cls=conv_dispatch.dispatch_class(alg))
         jaxpr = str(jax.make_jaxpr(lambda p: built.apply(p, x))(params))
         return ("dot_general" in jaxpr, "conv_general_dilated" in jaxpr)
 
@@ -62,4 +62,4 @@ def test_auto_on_cpu_sends_small_maps_to_im2col():
     assert ops(conv(320, 3), small, "direct") == (False, True)
     for alg in ("direct", "winograd2", "winograd4"):  # stride 2: not Winograd, and im2col is auto's only
         assert ops(downsampler, strided_small, alg) == (False, True), alg
-    assert (winograd.SMALL_MAP_PIXELS, winograd.SMALL_MAP_MIN_CHANNELS) == (32 * 32, 256)
+    assert (conv_dispatch.SMALL_MAP_PIXELS, conv_dispatch.SMALL_MAP_MIN_CHANNELS) == (32 * 32, 256)

@@ -14,7 +14,7 @@ from helpers import rel_err
 from convert import reference_configs as rc
 from convert.diffusers_models import load_model
 from convert.torch_models import build_diffusers_model, to_nchw, to_nhwc
-from ssd_jax.modeling import build_module
+from ssd_jax.models.build import build_module
 
 pytestmark = pytest.mark.parity
 
@@ -54,9 +54,9 @@ def check_vae(config, tmp_path, sizes, name):
     got = vae_outputs_jax(tmp_path, images)
     for (h, w), (lat_j, dec_j), (lat_t, dec_t) in zip(sizes, got, ref):
         e_lat, e_dec = rel_err(lat_j, lat_t), rel_err(dec_j, dec_t)
-        REPORT[f"{name} {h}x{w} latent"] = e_lat
-        REPORT[f"{name} {h}x{w} decode"] = e_dec
-        print(f"{name} {h}x{w}: latent rel err {e_lat:.2e}, decode rel err {e_dec:.2e}")
+        REPORT[f"{name} {w}x{h} latent"] = e_lat
+        REPORT[f"{name} {w}x{h} decode"] = e_dec
+        print(f"{name} {w}x{h}: latent rel err {e_lat:.2e}, decode rel err {e_dec:.2e}")
         assert e_lat <= TOL and e_dec <= TOL
 
 
@@ -85,8 +85,8 @@ def check_unet(config, tmp_path, sizes, name, batch=1):
     for (h, w), (s, t, c), r in zip(sizes, inputs, ref):
         got = np.asarray(fwd(params, s, t, c))
         err = rel_err(got, r)
-        REPORT[f"{name} latent {h}x{w}"] = err
-        print(f"{name} latent {h}x{w}: rel err {err:.2e}")
+        REPORT[f"{name} latent {w}x{h}"] = err
+        print(f"{name} latent {w}x{h}: rel err {err:.2e}")
         assert err <= TOL
 
 

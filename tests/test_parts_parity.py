@@ -17,15 +17,9 @@ from flax import traverse_util
 from helpers import port, rel_err
 
 from convert.torch_models import randomize_vectors_, to_nchw, to_nhwc
-from ssd_jax.attention import Attention, Transformer2DModel, dot_product_attention
-from ssd_jax.embeddings import timestep_embedding
-from ssd_jax.layers import (
-    Downsample2D,
-    GroupNorm,
-    ResnetBlock2D,
-    Upsample2D,
-    nearest_resize,
-)
+from ssd_jax.models.attention import Attention, Transformer2DModel, dot_product_attention
+from ssd_jax.models.embeddings import timestep_embedding
+from ssd_jax.models.layers import Downsample2D, GroupNorm, ResnetBlock2D, Upsample2D, nearest_resize
 
 pytestmark = pytest.mark.parity
 

@@ -17,7 +17,8 @@ from convert.torch_conditional_decoder import TorchConditionalDecoder
 from convert.torch_models import to_nchw
 from convert.torch_pipeline import TorchSSD
 from ssd_jax.checkpoint import load_checkpoint
-from ssd_jax.pipeline import Pipeline, SSDModel
+from ssd_jax.model import SSDModel
+from ssd_jax.pipeline import Pipeline
 
 pytestmark = pytest.mark.parity
 
@@ -59,8 +60,8 @@ def check(folder, ckpt, sizes, name, bf16=False):
             depth, _rel, deg = fwd(params, jnp.asarray(rgb), jnp.asarray(sp), jnp.asarray(valid),
                                   jnp.asarray(sp), jnp.asarray(valid))
             err = float(np.abs(np.asarray(depth) - ref).max() / np.abs(ref).max())
-            REPORT[f"{name} {dtype} {h}x{w}"] = err
-            print(f"{name} {dtype} {h}x{w}: max|depth err|/max depth = {err:.2e}")
+            REPORT[f"{name} {dtype} {w}x{h}"] = err
+            print(f"{name} {dtype} {w}x{h}: max|depth err|/max depth = {err:.2e}")
             errs.append((dtype, err))
             assert not np.any(np.asarray(deg))
     return errs

@@ -5,9 +5,9 @@ import pytest
 import torch
 from diffusers import DDIMScheduler
 
-from ssd_jax.configs import ConfigError
+from ssd_jax.configs import ConfigError, SchedulerConfig
+from ssd_jax.model import predicted_x0
 from ssd_jax.pipeline import padded, processing_size, resize_and_pad, sparse_to_grid
-from ssd_jax.scheduler import SchedulerConfig, predicted_x0
 
 
 def test_processing_size_as_marigold():

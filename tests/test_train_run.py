@@ -43,7 +43,7 @@ def _leaves(tree):
 
 
 def test_overrides_and_presets():
-    cfg = apply_overrides(PRESETS["demo"], ["steps=7", "synthetic_size=48x64", "remat=true", "lr_unet=1e-5"])
+    cfg = apply_overrides(PRESETS["demo"], ["steps=7", "synthetic_size=64x48", "remat=true", "lr_unet=1e-5"])
     assert (cfg.steps, cfg.synthetic_size, cfg.remat, cfg.lr_unet) == (7, (48, 64), True, 1e-5)
     with pytest.raises(ValueError, match="unknown config key 'stepz'"):
         apply_overrides(cfg, ["stepz=3"])
@@ -59,8 +59,8 @@ def test_build_model_takes_the_configured_condition_variant(tmp_path):
     from convert.__main__ import main as convert_main
     from convert.make_random import make_random_pipeline
     from ssd_jax.checkpoint import load_checkpoint, save_checkpoint
-    from ssd_jax.conditional_decoder import has_condition_mask
-    from train.run import build_model
+    from ssd_jax.models.conditional_decoder import has_condition_mask
+    from train.build import build_model
 
     make_random_pipeline(tmp_path / "src", tiny=True, text_encoder=False, seed=2)
     ckpt = tmp_path / "ckpt"
@@ -78,7 +78,9 @@ def test_build_model_takes_the_configured_condition_variant(tmp_path):
     assert load_checkpoint(tmp_path / "masked")[1].condition_mask
 
 
-def test_mask_variant_trains_exports_and_an_old_run_resumes_as_it(tmp_path):
+def test_mask_variant_trains_exports_and_an_old_run_resumes_as_it(tmp_path, caplog):
+    import logging
+
     from ssd_jax.checkpoint import load_checkpoint
 
     synth = f"synthetic_dir={tmp_path / 's'}"
@@ -92,10 +94,19 @@ def test_mask_variant_trains_exports_and_an_old_run_resumes_as_it(tmp_path):
     meta = json.loads(meta_file.read_text())
     del meta["config"]["condition_mask"]
     meta_file.write_text(json.dumps(meta))
-    again = _run(tmp_path / "w", "steps=3", "save_every=3", synth)  # the same command, no condition_mask
-    assert again.returncode == 0, again.stdout + again.stderr
-    assert "predates the 3-channel condition" in again.stdout + again.stderr and "resuming from step 2" in again.stdout
-    assert load_checkpoint(tmp_path / "w" / "export")[1].condition_mask
+    # The same command without condition_mask: the run's setup and restore phases, in this process.
+    from train import loop
+
+    cfg = apply_overrides(PRESETS["demo"], [*SMALL, "steps=3", "save_every=3", synth])
+    assert not cfg.condition_mask
+    caplog.set_level(logging.INFO, logger="train")
+    session = loop.setup(cfg, (tmp_path / "w").resolve())
+    assert "predates the 3-channel condition" in caplog.text
+    assert session.cfg.condition_mask and session.ssd_config.condition_mask
+    assert loop.restore(session) == 2  # the 4-channel params and optimizer state restore into it
+    assert session.trainable["conditional_decoder"]["condition_encoder"]["conv_in"]["kernel"].shape[2] == 4
+    assert json.loads((tmp_path / "w" / "config.json").read_text())["condition_mask"] is True
+    session.ckpts.close()
 
 
 def test_resume_after_sigkill_is_exact(tmp_path):
@@ -150,10 +161,10 @@ DP_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, os.getcwd())
     jax.config.update("jax_default_matmul_precision", "highest")
     from train.config import PRESETS, apply_overrides
-    from train.run import build_model, param_shardings
-    from ssd_jax.training import split_params
-    from ssd_jax.optim import make_optimizer
-    from ssd_jax.pipeline import SSDModel
+    from train.build import build_model, param_shardings
+    from ssd_jax.params import split_params
+    from ssd_jax.training.optim import make_optimizer
+    from ssd_jax.model import SSDModel
     assert jax.device_count() == 2, jax.devices()
     cfg = apply_overrides(PRESETS["demo"], ["accumulation=1", "micro_batch=2", "warmup_steps=0"])
     params, ssd = build_model(cfg)
@@ -165,7 +176,7 @@ DP_SCRIPT = textwrap.dedent("""
     batch = {"rgb": rng.uniform(-1, 1, (B, H, W, 3)).astype(np.float32), "depth": depth,
              "valid": rng.uniform(size=(B, H, W)) < 0.95, "sparse": rng.uniform(size=(B, H, W)) < 0.05}
     results, grads = {}, {}
-    from ssd_jax.training import loss_fn
+    from ssd_jax.training.step import loss_fn
     for name, devices, shard in (("one", jax.devices()[:1], False), ("two", jax.devices(), False),
                                  ("two_sharded", jax.devices(), True)):
         mesh = jax.make_mesh((len(devices),), ("data",), axis_types=(jax.sharding.AxisType.Auto,), devices=devices)
@@ -222,3 +233,58 @@ def test_data_parallel_step_equals_single_device(tmp_path):
         assert r["grad_rel_err"] <= 1e-4, (name, r)  # float32 all-reduce order (seen 6e-6 to 1.2e-5)
         assert r["rel_err"] <= 1e-6, (name, r)
         assert r["noise_fraction"] < 0.5 and r["noise_update_over_lr"] <= 1.1, (name, r)
+
+
+def test_sigterm_saves_the_step_reached_and_says_how_to_resume(tmp_path):
+    proc = _run(tmp_path / "w", "steps=400", "save_every=1000", f"synthetic_dir={tmp_path / 's'}", wait=False)
+    metrics = tmp_path / "w" / "metrics.jsonl"
+    deadline = time.time() + 600
+    while not (metrics.is_file() and metrics.read_text().strip()) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 128 + signal.SIGTERM, out
+    assert "Traceback" not in out
+    step = int(out.split("stopped at step ")[1].split(";")[0])
+    assert f"stopped at step {step}; rerun the same command to resume" in out and 5 <= step < 400
+    state, _ = _restore(tmp_path / "w", step)
+    assert int(state["step"]) == step
+
+
+def test_an_unreadable_latest_checkpoint_is_set_aside_and_the_previous_one_used(tmp_path, caplog):
+    import logging
+
+    import jax.numpy as jnp
+
+    from train.checkpointing import TrainCheckpointError, TrainCheckpoints
+
+    like = {"w": jnp.zeros(4, jnp.float32), "step": jnp.asarray(0, jnp.int32)}
+    ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
+    for step in (1, 2, 3):
+        state = {"w": jnp.full(4, step, jnp.float32), "step": jnp.asarray(step, jnp.int32)}
+        ckpts.save(step, state, {"pos": step}, {"config": {}})
+    ckpts.close()
+    for f in (tmp_path / "c" / "3" / "state").rglob("*"):  # truncate every array file of step 3
+        if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
+            f.write_bytes(f.read_bytes()[:3])
+    (tmp_path / "c" / "4").mkdir()  # an empty step folder
+    caplog.set_level(logging.WARNING, logger="train")
+    ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
+    step, state, data, _ = ckpts.restore_newest(like)
+    assert (step, data, int(state["step"])) == (2, {"pos": 2}, 2)
+    np.testing.assert_array_equal(state["w"], np.full(4, 2, np.float32))
+    assert f"training checkpoint {tmp_path / 'c' / '3'} is unreadable" in caplog.text
+    assert (tmp_path / "c" / "3.unreadable").is_dir() and (tmp_path / "c" / "4.unreadable").is_dir()
+    again = {"w": jnp.full(4, 9, jnp.float32), "step": jnp.asarray(3, jnp.int32)}
+    ckpts.save(3, again, {"pos": 3}, {"config": {}})  # the step again
+    assert ckpts.restore_newest(like)[0] == 3
+    ckpts.close()
+    for step in (1, 2, 3):
+        (tmp_path / "c" / str(step) / "state" / "_METADATA").unlink(missing_ok=True)
+        for f in (tmp_path / "c" / str(step) / "state").rglob("*"):
+            if f.is_file():
+                f.write_bytes(b"")
+    ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
+    with pytest.raises(TrainCheckpointError, match="no training checkpoint in .* can be read"):
+        ckpts.restore_newest(like)
+    ckpts.close()

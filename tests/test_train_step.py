@@ -18,13 +18,13 @@ from convert.torch_models import (
 from convert.torch_pipeline import TorchSSD
 from convert.torch_training import torch_loss
 from convert.weights import flax_to_torch, torch_to_flax
-from ssd_jax.checkpoint import SSDConfig
-from ssd_jax.conditional_decoder import conditional_decoder_shapes
-from ssd_jax.configs import config_from_dict
-from ssd_jax.modeling import param_shapes
-from ssd_jax.optim import clip_by_global_norm, iter_exponential, make_optimizer
-from ssd_jax.pipeline import SSDModel
-from ssd_jax.training import make_train_step
+from ssd_jax.configs import SSDConfig, config_from_dict
+from ssd_jax.model import SSDModel
+from ssd_jax.models.build import param_shapes
+from ssd_jax.models.conditional_decoder import conditional_decoder_shapes
+from ssd_jax.params import inference_params, split_params
+from ssd_jax.training.optim import clip_by_global_norm, iter_exponential, make_optimizer
+from ssd_jax.training.step import make_train_step
 from train.config import TrainConfig
 
 pytestmark = pytest.mark.parity
@@ -128,9 +128,9 @@ def test_optimizer_step_matches_torch_adamw():
     vae_cfg, unet_cfg = config_from_dict(rc.TINY_VAE), config_from_dict(rc.TINY_UNET)
     ssd_cfg = SSDConfig(vae_cfg, unet_cfg)
     vae_p = torch_to_flax(state_dict_numpy(vae_t), param_shapes(vae_cfg))
-    trainable = {"unet": torch_to_flax(state_dict_numpy(unet_t), param_shapes(unet_cfg)),
-                 "conditional_decoder": torch_to_flax(state_dict_numpy(dc_t), conditional_decoder_shapes(vae_cfg))}
-    frozen = {"vae_encoder": {"encoder": vae_p["encoder"], "quant_conv": vae_p["quant_conv"]}, "text_embedding": emb}
+    trainable, frozen = split_params(inference_params(
+        vae_p, torch_to_flax(state_dict_numpy(unet_t), param_shapes(unet_cfg)),
+        torch_to_flax(state_dict_numpy(dc_t), conditional_decoder_shapes(vae_cfg)), emb))
     start = jax.tree_util.tree_map(np.array, trainable)
 
     ref = TorchSSD(vae_t, unet_t, dc_t, torch.from_numpy(emb), ssd_cfg.scheduler.alpha_bar(999)).train()

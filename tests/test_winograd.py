@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from jax import lax
 
-from ssd_jax import winograd
-from ssd_jax.layers import ResnetBlock2D, conv
+from ssd_jax.models.layers import ResnetBlock2D, conv
+from ssd_jax.ops import conv_dispatch, winograd
 
 
 def direct(x, k):
@@ -85,7 +85,7 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
     np.testing.assert_array_equal(conv(16, 3, algorithm="auto").apply(p3, small),  # auto: 8x8x16 stays direct
                                   conv(16, 3, algorithm="direct").apply(p3, small))
     with pytest.raises(ValueError, match="conv algorithm"):
-        winograd.set_conv_algorithm("fft")
+        conv_dispatch.set_conv_algorithm("fft")
     with pytest.raises(ValueError, match="conv algorithm"):
         conv(16, 3, algorithm="fft")
 
@@ -95,7 +95,7 @@ def test_a_built_model_keeps_its_algorithm():
     (set_conv_algorithm, a scope) does not reach a model already built, traced or not."""
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.standard_normal((1, 32, 32, 64)), jnp.float32)
-    with winograd.conv_algorithm_scope("direct"):
+    with conv_dispatch.conv_algorithm_scope("direct"):
         layer = conv(64, 3)
         block = ResnetBlock2D(64, 8, 1e-6)
     assert block.conv_algorithm == "direct"
@@ -104,7 +104,7 @@ def test_a_built_model_keeps_its_algorithm():
     want = direct(x, params["params"]["kernel"]) + params["params"]["bias"]
     fn = jax.jit(lambda p, b: (layer.apply(p, x), block.apply(b, x)))
     y, by = fn(params, bparams)
-    with winograd.conv_algorithm_scope("winograd4"):
+    with conv_dispatch.conv_algorithm_scope("winograd4"):
         y2, by2 = fn(params, bparams)  # cached trace
         y3, by3 = jax.jit(lambda p, b: (layer.apply(p, x), block.apply(b, x)))(params, bparams)  # a new trace
     for got in (y, y2, y3):
@@ -179,6 +179,6 @@ def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():
     assert "conv_general_dilated" in str(jax.make_jaxpr(lambda p: ld.apply(p, x))(params))
     np.testing.assert_array_equal(ld.apply(params, x), ref)
     # a Flax 1x1 conv with its default "SAME" padding (D_C's fusion convs) goes the same way
-    fusion = nn.Conv(8, (1, 1), conv_general_dilated_cls=winograd.dispatch_class("auto"))
+    fusion = nn.Conv(8, (1, 1), conv_general_dilated_cls=conv_dispatch.dispatch_class("auto"))
     pf = fusion.init(jax.random.PRNGKey(4), x)
     assert "dot_general" in str(jax.make_jaxpr(lambda p: fusion.apply(p, x))(pf))

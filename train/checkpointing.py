@@ -3,16 +3,25 @@
 Each step directory holds ``state`` (trainable params, optimizer state, step, RNG key), ``data``
 (the grain iterator state, JSON) and ``meta`` (the run config, JSON). Orbax writes a step into a
 temporary directory and renames it only when complete, so an interrupted save leaves nothing
-that ``latest_step`` would pick up.
+that ``latest_step`` would pick up. A step that cannot be read anyway (a file deleted or
+truncated, an empty folder) is moved aside to ``N.unreadable`` with a warning, and the newest
+readable one is used.
 """
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+
+log = logging.getLogger("train")
+
+
+class TrainCheckpointError(Exception):
+    """No training checkpoint in the folder can be read."""
 
 
 class TrainCheckpoints:
@@ -40,6 +49,43 @@ class TrainCheckpoints:
         out = self.manager.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore(), meta=ocp.args.JsonRestore()))
         return out["state"], out["data"], out["meta"]
+
+    def _set_aside(self, step: int, error: Exception) -> None:
+        bad = self.directory / str(step)
+        aside, n = self.directory / f"{step}.unreadable", 1
+        while aside.exists():
+            n += 1
+            aside = self.directory / f"{step}.unreadable.{n}"
+        reason = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
+        log.warning("training checkpoint %s is unreadable (%s): moved to %s; resuming from an older one",
+                    bad, reason, aside.name)
+        if bad.exists():
+            bad.rename(aside)
+        self.manager.reload()
+
+    def newest_meta(self) -> tuple[int, dict] | None:
+        """(step, meta) of the newest step whose meta reads; unreadable steps are set aside."""
+        for step in sorted(self.manager.all_steps(), reverse=True):
+            try:
+                return step, self.meta(step)
+            except Exception as e:  # Orbax raises many types for missing or truncated files
+                self._set_aside(step, e)
+        return None
+
+    def restore_newest(self, like_state: Any) -> tuple[int, Any, dict, dict] | None:
+        """(step, state, data, meta) of the newest readable step; None when there is none at all.
+        Raises :class:`TrainCheckpointError` when there are steps and none reads."""
+        steps = sorted(self.manager.all_steps(), reverse=True)
+        for step in steps:
+            try:
+                return (step, *self.restore(step, like_state))
+            except Exception as e:  # Orbax raises many types for missing or truncated files
+                self._set_aside(step, e)
+        if steps:
+            raise TrainCheckpointError(f"no training checkpoint in {self.directory} can be read (steps "
+                                       f"{', '.join(map(str, steps))} were set aside as N.unreadable); "
+                                       "rerun to start from step 0")
+        return None
 
     def close(self) -> None:
         self.manager.close()

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from ssd_jax.sizes import parse_size
+
 from .data.datasets import VKITTI_CAMERAS, VKITTI_VARIATIONS
 
 
@@ -30,7 +32,7 @@ class TrainConfig:
     synthetic_dir: str = ""  # default: <workdir>/synthetic
     synthetic_train_scenes: int = 192
     synthetic_eval_scenes: int = 16
-    synthetic_size: tuple[int, int] = (64, 64)  # H, W
+    synthetic_size: tuple[int, int] = (64, 64)  # (H, W); an override is WxH: synthetic_size=128x96
     hypersim_fraction: float = 0.9  # of batches; the rest from Virtual KITTI 2
     density_min: float = 0.0016  # sparse points per pixel, drawn per sample uniformly
     density_max: float = 0.05
@@ -50,7 +52,7 @@ class TrainConfig:
     adam_b2: float = 0.999
     adam_eps: float = 1e-8
     grad_clip: float = 1.0
-    # Clip by one scalar factor that XLA fuses into the Adam updates (ssd_jax.optim.clip_by_global_norm):
+    # Clip by one scalar factor that XLA fuses into the Adam updates (ssd_jax.training.optim.clip_by_global_norm):
     # 2.3 GB less memory for the full model's step, but the demo trained 22% slower on CPU.
     grad_clip_fused: bool = False
     dtype: str = "float32"  # compute dtype; params and optimizer state stay float32
@@ -96,14 +98,15 @@ def _parse_value(field: dataclasses.Field, text: str) -> Any:
         return float(text)
     if typ.startswith("tuple[str"):
         return tuple(p.strip() for p in text.split(",") if p.strip())
+    if field.name == "synthetic_size":
+        return parse_size(text)
     if typ.startswith("tuple"):
-        parts = text.lower().replace("x", ",").split(",")
-        return tuple(int(p) for p in parts)
+        return tuple(int(p) for p in text.split(","))
     return text
 
 
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """``["steps=100", "lr_unet=1e-5", "synthetic_size=96x128", "vkitti_cameras=Camera_0"]`` -> new
+    """``["steps=100", "lr_unet=1e-5", "synthetic_size=128x96", "vkitti_cameras=Camera_0"]`` -> new
     config (string lists comma-separated). Unknown keys error."""
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
     changes = {}

@@ -141,7 +141,7 @@ def _names(text: str) -> tuple[str, ...]:
     return tuple(p.strip() for p in text.split(",") if p.strip())
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m train.data.check", description=__doc__.split("\n\n")[0])
     ap.add_argument("--hypersim", type=Path, help="Hypersim root, Marigold-preprocessed (train/filename_meta_train.csv)")
     ap.add_argument("--hypersim-list", type=Path,
@@ -153,6 +153,11 @@ def main(argv=None) -> int:
     ap.add_argument("--vkitti-cameras", type=_names, default=VKITTI_CAMERAS,
                     help=f"comma-separated cameras (default: {','.join(VKITTI_CAMERAS)})")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
     args = ap.parse_args(argv)
     if not args.hypersim and not args.vkitti:
         ap.error("give --hypersim DIR and/or --vkitti DIR")

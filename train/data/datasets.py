@@ -7,13 +7,13 @@ Each reader lists its samples at construction (paths only) and loads one sample 
   (columns ``rgb_path``, ``depth_path`` relative to the split folder), or a filename list
   (lines ``rgb_path depth_path``, e.g. Marigold's ``filename_list_train_filtered.txt``: the paper's
   365 scenes, 54K samples), tone-mapped RGB PNG, ``depth_plane`` uint16 millimetres; resized to
-  480x640 (RGB bilinear, depth nearest); valid where 1e-5 < d < 65 m.
+  640x480 (RGB bilinear, depth nearest); valid where 1e-5 < d < 65 m.
 - Virtual KITTI 2 (1242x375): ``<Scene>/<variation>/frames/rgb/Camera_<k>/rgb_<n>.jpg`` and
   ``.../frames/depth/Camera_<k>/depth_<n>.png`` uint16 centimetres (sky = 655.35 m), in one tree
   or in the release's two (``vkitti_2.0.3_rgb/`` and ``vkitti_2.0.3_depth/``, or ``rgb/`` and
   ``depth/``) under the root. The paper's set: every scene in the weather variations morning, fog,
   rain, sunset and overcast (not clone or the rotated ones), both cameras; KITTI benchmark crop
-  352x1216 (bottom-centre: top = H - 352, left = (W - 1216) / 2); valid where 1e-5 < d < 80 m (so
+  1216x352 (bottom-centre: top = H - 352, left = (W - 1216) / 2); valid where 1e-5 < d < 80 m (so
   the sky is excluded).
 """
 
@@ -187,7 +187,7 @@ class VirtualKITTI2:
             h, w = depth.shape
             ch, cw = self.crop_size
             if h < ch or w < cw:
-                raise DataError(f"{rgb_path} is {h}x{w}, smaller than the KITTI crop {ch}x{cw}")
+                raise DataError(f"{rgb_path} is {w}x{h}, smaller than the KITTI crop {cw}x{ch}")
             top, left = h - ch, (w - cw) // 2
             rgb, depth = rgb[top:top + ch, left:left + cw], depth[top:top + ch, left:left + cw]
         return {"rgb": rgb, "depth": depth.astype(np.float32), "valid": (depth > 1e-5) & (depth < self.max_depth)}

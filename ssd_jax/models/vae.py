@@ -11,18 +11,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ..configs import VAEConfig
 from .attention import Attention
-from .configs import VAEConfig
-from .layers import (
-    Downsample2D,
-    Dtype,
-    GroupNorm,
-    ResnetBlock2D,
-    Upsample2D,
-    conv,
-    default_conv_algorithm,
-    remat_if,
-)
+from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv, default_conv_algorithm, remat_if
 
 VAE_EPS = 1e-6
 

@@ -14,19 +14,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ..configs import UNetConfig
 from .attention import Transformer2DModel
-from .configs import UNetConfig
 from .embeddings import TimestepEmbedding, timestep_embedding
-from .layers import (
-    Downsample2D,
-    Dtype,
-    GroupNorm,
-    ResnetBlock2D,
-    Upsample2D,
-    conv,
-    default_conv_algorithm,
-    remat_if,
-)
+from .layers import Downsample2D, Dtype, GroupNorm, ResnetBlock2D, Upsample2D, conv, default_conv_algorithm, remat_if
 
 
 class DownBlock(nn.Module):

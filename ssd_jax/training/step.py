@@ -8,8 +8,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from .normalize import normalize_depth
-from .pipeline import SSDModel
+from ..depth.normalize import normalize_depth
+from ..model import SSDModel
 
 # A batch: rgb [B, H, W, 3] float32 in [-1, 1]; depth [B, H, W] metres; valid [B, H, W] bool
 # (dense GT); sparse [B, H, W] bool (the GT pixels given as the condition).
@@ -43,10 +43,3 @@ def make_train_step(model: SSDModel, tx: optax.GradientTransformation):
         return trainable, opt_state, {**aux, "grad_norm": optax.global_norm(grads)}
 
     return step
-
-
-def split_params(params: Mapping) -> tuple[dict, dict]:
-    """Inference params -> (trainable {unet, conditional_decoder}, frozen {vae_encoder, text_embedding})."""
-    trainable = {k: params[k] for k in ("unet", "conditional_decoder")}
-    frozen = {k: params[k] for k in ("vae_encoder", "text_embedding")}
-    return trainable, frozen

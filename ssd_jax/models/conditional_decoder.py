@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import winograd
-from .configs import VAEConfig
+from ..configs import VAEConfig
+from ..ops import conv_dispatch
 from .layers import Downsample2D, Dtype, conv, default_conv_algorithm
 from .vae import Decoder, DownEncoderBlock2D, VAEMidBlock
 
@@ -106,7 +106,7 @@ class ConditionalDecoder(nn.Module):
         for level, feat in enumerate(features):
             fusion = nn.Conv(feat.shape[-1], (1, 1), dtype=self.dtype, param_dtype=jnp.float32,
                              kernel_init=nn.initializers.zeros, bias_init=nn.initializers.zeros,
-                             conv_general_dilated_cls=winograd.dispatch_class(self.conv_algorithm),
+                             conv_general_dilated_cls=conv_dispatch.dispatch_class(self.conv_algorithm),
                              name=f"fusion.{level}")
             fusers.append(_Fuser(fusion, feat))
         if cfg.use_post_quant_conv:

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import winograd
+from ..ops import conv_dispatch
 
 Dtype = Any
 
@@ -66,19 +66,19 @@ def remat_if(cls, flag: bool):
 def conv(features: int, kernel: int = 3, stride: int = 1, padding: int | str | None = None,
          dtype: Dtype = jnp.float32, name: str | None = None, algorithm: str | None = None) -> nn.Conv:
     """A torch-style Conv2d (symmetric zero padding ``kernel // 2`` unless given) that convolves
-    with ``algorithm`` (``ssd_jax.winograd.ALGORITHMS``; None: the default when this is called)."""
+    with ``algorithm`` (``ssd_jax.conv_dispatch.ALGORITHMS``; None: the default when this is called)."""
     if padding is None:
         padding = kernel // 2
     if isinstance(padding, int):
         padding = ((padding, padding), (padding, padding))
     return nn.Conv(features, (kernel, kernel), strides=(stride, stride), padding=padding,
                    dtype=dtype, param_dtype=jnp.float32, name=name,
-                   conv_general_dilated_cls=winograd.dispatch_class(algorithm or winograd.conv_algorithm()))
+                   conv_general_dilated_cls=conv_dispatch.dispatch_class(algorithm or conv_dispatch.conv_algorithm()))
 
 
 def default_conv_algorithm():
     """A module field holding the conv algorithm: the default at the module's construction."""
-    return dataclasses.field(default_factory=winograd.conv_algorithm)
+    return dataclasses.field(default_factory=conv_dispatch.conv_algorithm)
 
 
 def dense(features: int, use_bias: bool = True, dtype: Dtype = jnp.float32, name: str | None = None) -> nn.Dense:

@@ -5,7 +5,7 @@ the kernel: a 3x3 conv at 2x2 px x 1280 channels took 123 ms forward (275 ms wit
 one matmul over the 9 shifted copies 3.1 ms (80 ms); at 4x4 x 1280: 28 -> 6.6 ms (105 -> 29 ms);
 at 16x16 x 320 the two are even forward (8.0 / 7.1 ms) and the matmul's gradients are faster
 (30 -> 20 ms). The copies cost ``kh * kw`` times the input's memory, which is small on such maps.
-The UNet's deeper levels are such maps (at 128x128 px: 16x16 to 2x2 latents); ``ssd_jax.winograd``'s
+The UNet's deeper levels are such maps (at 128x128 px: 16x16 to 2x2 latents); ``ssd_jax.ops.conv_dispatch``'s
 dispatch sends them here (``auto`` on CPU).
 """
 

@@ -22,4 +22,4 @@ def colorize_depth(depth: np.ndarray, cmap: str = "Spectral") -> np.ndarray:
 def save_depth_png(path: str | Path, depth: np.ndarray) -> None:
     from PIL import Image
 
-    Image.fromarray(colorize_depth(depth)).save(path)
+    Image.fromarray(colorize_depth(depth)).save(path, format="PNG")

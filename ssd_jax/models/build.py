@@ -9,13 +9,13 @@ import jax.numpy as jnp
 import numpy as np
 from flax import traverse_util
 
-from .configs import UNetConfig, VAEConfig
+from ..configs import UNetConfig, VAEConfig
 from .unet import UNet2DConditionModel
 from .vae import AutoencoderKL
 
 
 def build_module(config: VAEConfig | UNetConfig, dtype: Any = jnp.float32, conv_algorithm: str | None = None):
-    """``conv_algorithm``: ``ssd_jax.winograd.ALGORITHMS``; None: the default now."""
+    """``conv_algorithm``: ``ssd_jax.ops.conv_dispatch.ALGORITHMS``; None: the default now."""
     kw = {} if conv_algorithm is None else {"conv_algorithm": conv_algorithm}
     if isinstance(config, VAEConfig):
         return AutoencoderKL(config, dtype, **kw)

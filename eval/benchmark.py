@@ -1,0 +1,214 @@
+"""A benchmark run in named phases: :func:`open_run` (the folder, the protocol, what identifies
+the run), :func:`check_resumable`, :func:`pending` (what ``results.csv`` already holds),
+:func:`load_method`, :func:`score` (one row per image and setting, appended as it goes),
+:func:`write_outputs` and :func:`report`; :func:`run` does them in order. ``eval.run`` is its CLI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ssd_jax.depth.metrics import mae_rmse
+
+from .layout import EvalSet, LayoutError
+from .methods import SSD, Interpolation
+from .protocols import Protocol
+from .results import STORED, RowWriter, read_rows, setting_order, summarize, sweep_curve, sweep_plot, table2
+from .sampling import SEED, sparse_from_gt
+
+log = logging.getLogger("eval")
+
+
+class EvalError(Exception):
+    """A run that cannot start; the message names the file and the problem."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalRequest:
+    """What the user asked for (``python -m eval.run``'s options)."""
+
+    data: Path  # a folder written by eval.prepare
+    out: Path  # the results folder
+    method: str = "ssd"  # ssd | e2e-ls | interpolation
+    checkpoint: Path | None = None
+    processing_resolution: int | None = None  # None: the protocol's
+    settings: tuple[str, ...] = (STORED,)  # "stored" and/or point counts as strings
+    limit: int | None = None
+    dtype: str = "float32"
+    name: str | None = None
+    progress: bool = True
+
+
+@dataclasses.dataclass
+class Run:
+    request: EvalRequest
+    evalset: EvalSet
+    config: dict  # what identifies the run (run.json)
+    names: list[str]  # the images, sorted
+    resolution: int
+    processing_hw: tuple[int, int] | None
+
+    @property
+    def protocol(self) -> Protocol:
+        return self.evalset.protocol
+
+    @property
+    def wanted(self) -> set[tuple[str, str]]:
+        return {(s, n) for s in self.request.settings for n in self.names}
+
+
+def open_run(req: EvalRequest) -> Run:
+    """Read the prepared folder and decide the processing size (the protocol's unless overridden)."""
+    try:
+        evalset = EvalSet(req.data)
+    except LayoutError as e:
+        raise EvalError(str(e)) from None
+    if req.method != "interpolation" and not req.checkpoint.exists():
+        raise EvalError(f"checkpoint {req.checkpoint} does not exist")
+    protocol = evalset.protocol
+    if req.processing_resolution is None:
+        resolution, processing_hw = protocol.processing_resolution, protocol.processing_size
+    else:
+        resolution, processing_hw = req.processing_resolution, None
+    name = req.name or (f"{req.method}:{req.checkpoint.resolve().name}" if req.checkpoint else req.method)
+    config = {"data": str(Path(req.data).resolve()), "dataset": evalset.dataset, "method": name,
+              "algorithm": req.method, "checkpoint": str(Path(req.checkpoint).resolve()) if req.checkpoint else None,
+              "dtype": req.dtype if req.checkpoint else None, "processing_resolution": resolution,
+              "processing_size": list(processing_hw) if processing_hw else None,
+              "protocol": protocol.to_dict(), "seed": SEED}
+    names = evalset.names[: req.limit] if req.limit else evalset.names
+    return Run(req, evalset, config, names, resolution, processing_hw)
+
+
+def check_resumable(run: Run) -> None:
+    """Refuse an ``--out`` holding another run's results; record this run's ``run.json``."""
+    out = run.request.out
+    out.mkdir(parents=True, exist_ok=True)
+    run_file = out / "run.json"
+    if run_file.is_file():
+        before = json.loads(run_file.read_text())
+        diff = {k: (before.get(k), v) for k, v in run.config.items() if before.get(k) != v}
+        if diff:
+            changes = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in diff.items())
+            raise EvalError(f"{out} holds results of a different run ({changes}); use another --out")
+    run_file.write_text(json.dumps(run.config, indent=2))
+
+
+def pending(run: Run) -> tuple[list[dict], set, list[str]]:
+    """(rows already in ``results.csv``, their (setting, name) keys, the images still to score)."""
+    rows = list(read_rows(run.request.out / "results.csv"))
+    done = {(r["setting"], r["name"]) for r in rows}
+    todo = [n for n in run.names if any((s, n) not in done for s in run.request.settings)]
+    if done & run.wanted:
+        log.info("resuming: %d of %d results already in %s", len(done & run.wanted), len(run.wanted),
+                 run.request.out / "results.csv")
+    return rows, done, todo
+
+
+def load_method(run: Run):
+    """The callable ``(rgb [H, W, 3] uint8, sparse [H, W] metres) -> depth [H, W] metres``."""
+    req = run.request
+    if req.method == "interpolation":
+        return Interpolation()
+    from ssd_jax.checkpoint import CheckpointError
+
+    try:
+        return SSD(req.checkpoint, req.dtype, run.resolution, run.processing_hw, req.method)
+    except CheckpointError as e:
+        raise EvalError(str(e)) from None
+
+
+def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, protocol: Protocol | None = None) -> dict:
+    """One prediction, mapped onto the GT grid by the protocol, and its metrics; a prediction that
+    fails is recorded (NaN + the reason). The latency is the method's call alone."""
+    t0 = time.perf_counter()
+    try:
+        pred = np.asarray(method(rgb, sparse))
+        error = ""
+    except ValueError as e:  # e.g. ssd_jax.pipeline.InputError: too few points
+        pred, error = None, f"{type(e).__name__}: {e}"
+    latency = time.perf_counter() - t0
+    if pred is not None and protocol is not None:
+        pred = protocol.to_gt_grid(pred)
+    if pred is None:
+        mae, rmse, n = float("nan"), float("nan"), int((gt > 0).sum())
+    else:
+        mae, rmse, n = mae_rmse(pred, gt)
+        if n and not np.isfinite(mae):
+            error = "non-finite prediction on valid GT pixels"
+        elif n == 0:
+            error = "no valid GT pixel"
+    return {"mae": mae, "rmse": rmse, "n_pixels": n, "latency_s": latency, "error": error}
+
+
+
+
+def write_outputs(out: Path, config: dict, rows: list[dict], total: int) -> dict:
+    settings = summarize(rows)
+    summary = {**config, "complete": len(rows) >= total,
+               "settings": {s: settings[s] for s in setting_order(settings)}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    entries = [{"method": config["method"], "dataset": config["dataset"], "summary": v,
+                "label": "" if s == STORED else f"({s} pts)"} for s, v in summary["settings"].items()]
+    (out / "table.md").write_text(table2(entries))
+    curve = sweep_curve(summary)
+    if curve:
+        sweep_plot(out / "sweep.png", {config["method"]: curve}, config["dataset"])
+    return summary
+
+
+def score(run: Run, method, rows: list[dict], done: set, todo: list[str]) -> None:
+    """Score each pending (image, setting), appending a row to ``results.csv`` (and ``rows``) as it goes."""
+    req, protocol = run.request, run.protocol
+    writer = RowWriter(req.out / "results.csv", rows)
+    bar = tqdm(total=len(run.wanted), initial=len(done & run.wanted), desc=f"{run.config['method']} on "
+               f"{run.evalset.dataset}", unit="img", disable=not req.progress)
+    try:
+        for n in todo:
+            s = run.evalset.load(n)
+            for setting in req.settings:
+                if (setting, n) in done:
+                    continue
+                sparse = (s.sparse if setting == STORED else
+                          protocol.points_to_image(sparse_from_gt(s.gt, int(setting), SEED), s.rgb.shape[:2]))
+                row = {"setting": setting, "name": n, "num_points": int((sparse > 0).sum()),
+                       **evaluate_one(method, s.rgb, sparse, s.gt, protocol)}
+                writer.write(row)
+                rows.append(row)
+                bar.update(1)
+                bar.set_postfix(mae=f"{row['mae']:.3f}")
+    finally:
+        bar.close()
+        writer.close()
+
+
+def report(run: Run, summary: dict) -> None:
+    """Print ``table.md`` and one line per setting."""
+    print((run.request.out / "table.md").read_text())
+    for s, v in summary["settings"].items():
+        names = ", ".join(list(v["not_evaluated"])[:5])
+        bad = f", {len(v['not_evaluated'])} not evaluated: {names}" if v["not_evaluated"] else ""
+        print(f"{s}: {v['evaluated']}/{v['images']} images, MAE {v['mae']:.4f} RMSE {v['rmse']:.4f} m "
+              f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), time per image: mean "
+              f"{v['latency_mean_s'] * 1e3:.1f} ms, median {v['latency_median_s'] * 1e3:.1f} ms "
+              f"(first call, with compilation: {v['latency_first_s'] * 1e3:.0f} ms){bad}")
+    print(f"protocol: {run.protocol.name} ({run.protocol.description})")
+
+
+def run(req: EvalRequest) -> dict:
+    """All phases; returns the summary. Raises :class:`EvalError`."""
+    r = open_run(req)
+    check_resumable(r)
+    rows, done, todo = pending(r)
+    if todo:
+        score(r, load_method(r), rows, done, todo)
+    summary = write_outputs(req.out, r.config, [x for x in rows if (x["setting"], x["name"]) in r.wanted], len(r.wanted))
+    report(r, summary)
+    return summary

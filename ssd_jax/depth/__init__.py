@@ -1,0 +1,1 @@
+"""Depth-map maths: normalisation, the least-squares metric fit, interpolation, metrics, colour maps."""

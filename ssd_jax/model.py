@@ -1,0 +1,121 @@
+"""The Marigold-SSD forward pass as pure functions of params (jittable).
+
+- :meth:`SSDModel.relative_depth` ``(params, rgb [B,H,W,3] in [-1,1], cond [B,H,W,3|4]) -> [B,H,W]``
+  in [-1, 1]: ``m = E(rgb) * s``; UNet on ``concat(m, 0)`` at t = 999 with the empty-prompt
+  embedding; ``x0 = sqrt(abar) x_t - sqrt(1 - abar) v``; ``D_C(x0 / s, cond)``; channel mean; clip.
+- :meth:`SSDModel.predict` adds the condition normalisation, the resize back to the input
+  resolution and the least-squares metric fit. ``method="e2e-ls"`` is the paper's single-step
+  baseline (Table 2, Marigold-E2E + LS): the plain VAE decoder, no condition, then the same fit.
+
+The params tree is :mod:`ssd_jax.params`'s.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from .configs import ConfigError, SSDConfig
+from .depth.align import align
+from .depth.normalize import normalize_depth
+from .models.conditional_decoder import ConditionalDecoder, condition_input
+from .models.unet import UNet2DConditionModel
+from .models.vae import AutoencoderKL
+from .ops import conv_dispatch
+from .params import plain_vae_decoder_params
+
+METHODS = ("ssd", "e2e-ls")  # Marigold-SSD; Marigold-E2E + least squares (the plain decoder D)
+
+
+def predicted_x0(model_output, x_t, alpha_bar: float, prediction_type: str):
+    """x0 from the UNet output at one timestep (any array type)."""
+    a, s = alpha_bar ** 0.5, (1.0 - alpha_bar) ** 0.5
+    if prediction_type == "v_prediction":
+        return a * x_t - s * model_output
+    if prediction_type == "epsilon":
+        return (x_t - s * model_output) / a
+    if prediction_type == "sample":
+        return model_output
+    raise ConfigError(f"prediction_type {prediction_type!r} is not supported")
+
+
+class SSDModel:
+    """The three networks and the single-step constants; methods are pure functions of params."""
+
+    def __init__(self, config: SSDConfig, dtype: Any = jnp.float32, remat: bool = False,
+                 conv_algorithm: str | None = None):
+        """``remat``: rematerialise UNet and D_C blocks in the backward pass (training memory).
+        ``conv_algorithm``: ``ssd_jax.ops.conv_dispatch.ALGORITHMS``; None: the default now
+        (``SSD_JAX_CONV`` or ``set_conv_algorithm``). It is fixed for this model's functions."""
+        self.config = config
+        self.dtype = jnp.dtype(dtype)
+        self.conv_algorithm = conv_dispatch.check_algorithm(conv_algorithm or conv_dispatch.conv_algorithm())
+        conv = self.conv_algorithm
+        self.vae = AutoencoderKL(config.vae, self.dtype, conv_algorithm=conv)
+        self.unet = UNet2DConditionModel(config.unet, self.dtype, remat, conv_algorithm=conv)
+        self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask, conv_algorithm=conv)
+        self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
+        self.scaling = config.vae.scaling_factor
+
+    def condition(self, normalised: jax.Array, valid: jax.Array) -> jax.Array:
+        """``[B, H, W]`` normalised sparse depth + validity -> D_C's condition in the model's variant."""
+        return condition_input(normalised, valid, self.config.condition_mask).astype(self.dtype)
+
+    def encode_rgb(self, params: Mapping, rgb: jax.Array) -> jax.Array:
+        """``[B, H, W, 3]`` in [-1, 1] -> scaled latent ``[B, H/8, W/8, 4]`` (posterior mean * s)."""
+        return self.vae.apply({"params": params["vae_encoder"]}, rgb, method=AutoencoderKL.encode) * self.scaling
+
+    def denoise(self, params: Mapping, rgb_latent: jax.Array) -> jax.Array:
+        """Single step from x_T = 0: scaled depth latent x0 ``[B, h, w, 4]``."""
+        x_t = jnp.zeros_like(rgb_latent)
+        emb = jnp.asarray(params["text_embedding"]).reshape((1,) + tuple(params["text_embedding"].shape[-2:]))
+        emb = jnp.broadcast_to(emb, (rgb_latent.shape[0],) + emb.shape[1:])
+        out = self.unet.apply({"params": params["unet"]}, jnp.concatenate([rgb_latent, x_t], axis=-1),
+                              jnp.full((rgb_latent.shape[0],), self.config.timestep), emb)
+        return predicted_x0(out.astype(jnp.float32), x_t.astype(jnp.float32), self.alpha_bar,
+                            self.config.scheduler.prediction_type)
+
+    def decode(self, params: Mapping, x0: jax.Array, cond: jax.Array) -> jax.Array:
+        """Scaled depth latent + condition ``[B, H, W, 3|4]`` -> relative depth ``[B, H, W]`` in [-1, 1]."""
+        img = self.decoder.apply({"params": params["conditional_decoder"]}, x0 / self.scaling, cond)
+        return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
+
+    def decode_plain(self, params: Mapping, x0: jax.Array) -> jax.Array:
+        """Scaled depth latent -> relative depth ``[B, H, W]`` through the plain VAE decoder D, run
+        from D_C's ``post_quant_conv`` + ``decoder`` params (D itself when D_C is untrained)."""
+        img = self.vae.apply({"params": plain_vae_decoder_params(params)}, x0 / self.scaling,
+                             method=AutoencoderKL.decode)
+        return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
+
+    def relative_depth(self, params: Mapping, rgb: jax.Array, cond: jax.Array | None, method: str = "ssd") -> jax.Array:
+        x0 = self.denoise(params, self.encode_rgb(params, rgb))
+        if method == "e2e-ls":
+            return self.decode_plain(params, x0)
+        if method != "ssd":
+            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        return self.decode(params, x0, cond)
+
+    def predict(self, params: Mapping, rgb: jax.Array, sparse_proc: jax.Array, valid_proc: jax.Array,
+                sparse: jax.Array, valid: jax.Array, crop: tuple[int, int] | None = None, method: str = "ssd"):
+        """Full forward.
+
+        rgb ``[B, Hp, Wp, 3]`` in [-1, 1] (processing grid, padded to a multiple of 8);
+        sparse_proc/valid_proc ``[B, Hp, Wp]`` the sparse metres moved onto that grid;
+        sparse/valid ``[B, H, W]`` the original sparse metres (the fit happens there);
+        crop: the unpadded processing size; method: ``"ssd"`` or ``"e2e-ls"`` (no condition).
+        Returns ``(depth [B, H, W] metres, relative [B, H, W] in [-1, 1], degenerate [B] bool)``.
+        """
+        cond = None
+        if method == "ssd":
+            norm, _, _ = normalize_depth(sparse_proc, valid_proc)
+            cond = self.condition(norm, valid_proc)
+        rel = self.relative_depth(params, rgb, cond, method)
+        if crop is not None:
+            rel = rel[:, : crop[0], : crop[1]]
+        if rel.shape[1:] != sparse.shape[1:]:
+            rel = jax.image.resize(rel, (rel.shape[0],) + tuple(sparse.shape[1:]), "linear", antialias=False)
+        depth, degenerate = align(rel, sparse, valid)
+        return depth, rel, degenerate

@@ -1,0 +1,1 @@
+"""Convolution backends: the dispatch (which algorithm per conv), Winograd and im2col."""

@@ -1,0 +1,1 @@
+"""Process settings: the persistent compile cache, XLA:CPU flags and heap, CLI logging."""

@@ -1,0 +1,22 @@
+"""Image sizes as users read and type them: ``WxH`` (width x height, as the paper writes 640x480),
+in every option, message and table. Arrays and size tuples in code stay ``(H, W)``."""
+
+from __future__ import annotations
+
+
+def parse_size(text: str, multiple: int = 1) -> tuple[int, int]:
+    """``"640x480"`` -> ``(480, 640)`` (H, W). Raises ``ValueError`` naming the text."""
+    try:
+        w, h = (int(v) for v in text.lower().strip().split("x"))
+    except ValueError:
+        raise ValueError(f"size {text!r} is not WxH (width x height in pixels, e.g. 640x480)") from None
+    if w < 1 or h < 1:
+        raise ValueError(f"size {text!r} must be positive")
+    if w % multiple or h % multiple:
+        raise ValueError(f"size {text!r} must be a multiple of {multiple} on both sides")
+    return h, w
+
+
+def format_size(hw) -> str:
+    """``(H, W)`` or an array's ``shape[:2]`` -> ``"WxH"``."""
+    return f"{int(hw[1])}x{int(hw[0])}"

@@ -1,0 +1,70 @@
+"""Replacing outputs: only what the program writes, and never without one whole copy."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from ssd_jax.runtime.folders import _backup_path, publish_folder, recover, staging_path
+
+
+def _tree(root, files):
+    for rel, text in files.items():
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(text)
+
+
+def _read(root):
+    return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_publish_replaces_only_its_own_entries(tmp_path):
+    out = tmp_path / "out"
+    _tree(out, {"vae/w.bin": "old", "notes.txt": "the user's", "mine/a.txt": "the user's too"})
+    new = staging_path(out)
+    _tree(new, {"vae/w.bin": "new", "unet/w.bin": "new"})
+    publish_folder(new, out)
+    assert _read(out) == {"mine/a.txt": "the user's too", "notes.txt": "the user's", "unet/w.bin": "new",
+                          "vae/w.bin": "new"}
+    assert not new.exists() and not _backup_path(out).exists()
+
+
+def test_a_kill_at_any_point_of_a_publish_is_recovered(tmp_path):
+    out = tmp_path / "out"
+    # Killed after the old copy was moved aside, before the new one was moved in: the old comes back.
+    _tree(_backup_path(out), {"vae/w.bin": "old", "notes.txt": "the user's"})
+    recover(out)
+    assert _read(out) == {"notes.txt": "the user's", "vae/w.bin": "old"}
+    # Killed after the new copy was moved in, before the user's files were moved back.
+    os.rename(out, _backup_path(out))
+    _tree(out, {"vae/w.bin": "new"})
+    recover(out)
+    assert _read(out) == {"notes.txt": "the user's", "vae/w.bin": "new"} and not _backup_path(out).exists()
+
+
+def test_checkpoint_and_export_with_force_keep_the_users_files(tmp_path):
+    from convert.make_random import make_random_pipeline
+    from convert.pipeline_folder import export_pipeline, import_pipeline
+    from ssd_jax.checkpoint import load_checkpoint
+
+    make_random_pipeline(tmp_path / "src", tiny=True, text_encoder=False, seed=3)
+    emb = tmp_path / "src" / "text_embedding.npy"
+    ckpt = tmp_path / "ckpt"
+    import_pipeline(tmp_path / "src", ckpt, emb)
+    (ckpt / "README.txt").write_text("the user's")
+    with pytest.raises(FileExistsError):
+        import_pipeline(tmp_path / "src", ckpt, emb)
+    import_pipeline(tmp_path / "src", ckpt, emb, overwrite=True)
+    assert (ckpt / "README.txt").read_text() == "the user's"
+    params, _ = load_checkpoint(ckpt)
+
+    folder = tmp_path / "export"
+    _tree(folder, {"notes.txt": "the user's", "vae/config.json": json.dumps({"stale": True})})
+    with pytest.raises(FileExistsError, match="only what the export writes is replaced"):
+        export_pipeline(ckpt, folder)
+    export_pipeline(ckpt, folder, overwrite=True)
+    assert (folder / "notes.txt").read_text() == "the user's"
+    assert "stale" not in json.loads((folder / "vae" / "config.json").read_text())
+    np.testing.assert_array_equal(np.load(folder / "text_embedding.npy"), params["text_embedding"])
+    assert not list(tmp_path.glob(".*"))

@@ -1,0 +1,74 @@
+"""The layering: import arrows point one way (read from the source, not from a run)."""
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# Inside ssd_jax, a module may import only from its own part or from parts of a lower rank.
+RANK = {"configs": 0, "sizes": 0, "ops": 0, "depth": 0, "runtime": 0, "synthetic": 0, "models": 1, "params": 2,
+        "checkpoint": 3, "model": 3, "pipeline": 4, "training": 4, "infer": 5}
+
+
+def imports(path: Path) -> set[str]:
+    """Absolute names of every module ``path`` imports (relative imports resolved)."""
+    package = list(path.relative_to(ROOT).with_suffix("").parts[:-1])
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            mod = ".".join(base + ([node.module] if node.module else []))
+            out.add(mod)
+            out.update(f"{mod}.{a.name}" for a in node.names)  # `from pkg import module`
+    return out
+
+
+def part(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[1] if parts[0] == "ssd_jax" and len(parts) > 1 else None
+
+
+def test_ssd_jax_imports_no_torch_and_nothing_above_it():
+    bad = []
+    for path in sorted((ROOT / "ssd_jax").rglob("*.py")):
+        top = {m.split(".")[0] for m in imports(path)}
+        bad += [f"{path.relative_to(ROOT)} imports {t}" for t in
+                sorted(top & {"torch", "diffusers", "transformers", "convert", "train", "eval", "tests"})]
+    assert not bad, bad
+
+
+def test_inside_ssd_jax_arrows_point_down():
+    bad = []
+    for path in sorted((ROOT / "ssd_jax").rglob("*.py")):
+        rel = path.relative_to(ROOT).with_suffix("").parts
+        if rel[-1] == "__init__" and len(rel) == 2:
+            continue  # the package's public API re-exports from everywhere
+        own = rel[1]
+        for m in imports(path):
+            target = part(m)
+            if target is None or target == own or target not in RANK:
+                continue
+            if RANK[target] >= RANK[own]:
+                bad.append(f"{'/'.join(rel)} -> {m}")
+    assert not bad, bad
+    assert set(RANK) >= {p.stem if p.is_file() else p.name for p in (ROOT / "ssd_jax").iterdir()
+                         if (p.suffix == ".py" and p.stem != "__init__") or (p.is_dir() and (p / "__init__.py").exists())}
+
+
+def test_train_and_eval_never_import_each_other():
+    bad = []
+    for a, b in (("train", "eval"), ("eval", "train")):
+        for path in sorted((ROOT / a).rglob("*.py")):
+            bad += [f"{path.relative_to(ROOT)} imports {m}" for m in imports(path) if m.split(".")[0] == b]
+    assert not bad, bad
+
+
+def test_the_inference_api_loads_without_torch():
+    code = ("import sys, ssd_jax, ssd_jax.infer, ssd_jax.pipeline; from ssd_jax import Pipeline; "
+            "bad = [m for m in ('torch', 'diffusers', 'transformers') if m in sys.modules]; print(bad); "
+            "sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr

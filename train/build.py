@@ -1,0 +1,97 @@
+"""What a training run starts from: the initial model, the datasets and the param shardings."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ssd_jax.checkpoint import load_checkpoint
+from ssd_jax.configs import SSDConfig, config_from_dict
+from ssd_jax.models.build import init_params
+from ssd_jax.models.conditional_decoder import conditional_decoder_from_vae, has_condition_mask, with_condition_mask
+from ssd_jax.params import TEXT_TOKENS, inference_params
+
+from .config import TrainConfig
+from .data.datasets import Hypersim, VirtualKITTI2
+from .data.synthetic import write_hypersim_layout, write_vkitti_layout
+
+log = logging.getLogger("train")
+
+TINY_VAE = {"_class_name": "AutoencoderKL", "block_out_channels": [16, 32, 32], "layers_per_block": 1,
+            "down_block_types": ["DownEncoderBlock2D"] * 3, "up_block_types": ["UpDecoderBlock2D"] * 3,
+            "latent_channels": 4, "norm_num_groups": 8}
+TINY_UNET = {"_class_name": "UNet2DConditionModel", "attention_head_dim": [2, 4, 4], "block_out_channels": [32, 64, 64],
+             "cross_attention_dim": 32, "layers_per_block": 1, "in_channels": 8, "out_channels": 4, "norm_num_groups": 8,
+             "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
+             "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"], "use_linear_projection": True}
+
+
+def build_model(cfg: TrainConfig) -> tuple[dict, SSDConfig]:
+    """Initial inference params and config: tiny random init, or a converted checkpoint. D_C takes
+    ``cfg.condition_mask``'s condition: a checkpoint of the other variant is converted exactly
+    (a zero mask channel added, or an untrained one dropped)."""
+    if cfg.model == "tiny":
+        vae_cfg, unet_cfg = config_from_dict(TINY_VAE), config_from_dict(TINY_UNET)
+        k1, k2, k3 = jax.random.split(jax.random.PRNGKey(cfg.seed), 3)
+        vae = jax.tree_util.tree_map(np.asarray, init_params(vae_cfg, k1))
+        unet = jax.tree_util.tree_map(np.asarray, init_params(unet_cfg, k2))
+        emb = np.asarray(jax.random.normal(k3, (TEXT_TOKENS, unet_cfg.cross_attention_dim_tuple[0])), np.float32)
+        params = inference_params(vae, unet, conditional_decoder_from_vae(vae, vae_cfg, cfg.condition_mask), emb)
+        return params, SSDConfig(vae_cfg, unet_cfg, condition_mask=cfg.condition_mask)
+    if not cfg.init:
+        raise SystemExit("error: this preset starts from a converted checkpoint: pass --init CKPT "
+                         "(python -m convert --src MARIGOLD_E2E_DIR --out CKPT)")
+    params, config = load_checkpoint(cfg.init)
+    if has_condition_mask(params["conditional_decoder"]) != cfg.condition_mask:
+        try:
+            params["conditional_decoder"] = with_condition_mask(params["conditional_decoder"], cfg.condition_mask)
+        except ValueError as e:
+            raise SystemExit(f"error: --init {cfg.init}: {e}") from None
+        log.info("D_C of %s converted to the %s condition", cfg.init, "4-channel" if cfg.condition_mask else "3-channel")
+    return params, dataclasses.replace(config, condition_mask=cfg.condition_mask)
+
+
+def build_datasets(cfg: TrainConfig, workdir: Path):
+    """(train datasets, weights, eval dataset or None)."""
+    if cfg.data == "synthetic":
+        root = Path(cfg.synthetic_dir) if cfg.synthetic_dir else workdir / "synthetic"
+        h, w = cfg.synthetic_size
+        if not (root / "hypersim" / "train" / "filename_meta_train.csv").is_file():
+            log.info("writing %d synthetic training scenes to %s", cfg.synthetic_train_scenes, root)
+            n_street = max(1, cfg.synthetic_train_scenes // 10)
+            write_hypersim_layout(root / "hypersim", "train", cfg.synthetic_train_scenes - n_street, h, w, cfg.seed)
+            write_hypersim_layout(root / "hypersim", "val", cfg.synthetic_eval_scenes, h, w, cfg.seed)
+            write_vkitti_layout(root / "vkitti", n_street, h, w, cfg.seed)
+        train = [Hypersim(root / "hypersim", "train", size=None),
+                 VirtualKITTI2(root / "vkitti", crop=False, variations=cfg.vkitti_variations, cameras=cfg.vkitti_cameras)]
+        return train, [cfg.hypersim_fraction, 1 - cfg.hypersim_fraction], Hypersim(root / "hypersim", "val", size=None)
+    if cfg.data == "hypersim_vkitti":
+        if not cfg.hypersim or not cfg.vkitti:
+            raise SystemExit("error: the paper preset needs --hypersim DIR and --vkitti DIR")
+        hs = Hypersim(cfg.hypersim, "train", filenames=cfg.hypersim_list or None)
+        val = Hypersim(cfg.hypersim, "val") if (Path(cfg.hypersim) / "val" / "filename_meta_val.csv").is_file() else None
+        vk = VirtualKITTI2(cfg.vkitti, variations=cfg.vkitti_variations, cameras=cfg.vkitti_cameras)
+        return [hs, vk], [cfg.hypersim_fraction, 1 - cfg.hypersim_fraction], val
+    raise SystemExit(f"error: unknown data {cfg.data!r} (synthetic or hypersim_vkitti)")
+
+
+def param_shardings(tree, mesh, shard: bool):
+    """Replicated, or (``shard``) each large param split over the data axis along its largest
+    dimension divisible by the number of devices."""
+    n = mesh.devices.size
+
+    def spec(x):
+        if shard and n > 1 and np.size(x) >= 2 ** 14:
+            dims = sorted(range(np.ndim(x)), key=lambda d: -np.shape(x)[d])
+            for d in dims:
+                if np.shape(x)[d] % n == 0:
+                    return NamedSharding(mesh, P(*([None] * d + ["data"])))
+        return NamedSharding(mesh, P())
+
+    return jax.tree_util.tree_map(spec, tree)

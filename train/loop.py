@@ -1,0 +1,260 @@
+"""A training run in named phases: :func:`setup`, :func:`restore`, :func:`evaluate_initial`,
+:func:`train_loop`, :func:`evaluate_final`, :func:`export`; :func:`run` does them in order.
+
+Everything is written under the workdir: ``config.json``, ``checkpoints/`` (Orbax, resumable),
+``metrics.jsonl``, ``tb/``, ``init_eval.json``, ``predictions.png``, ``export/`` (an inference
+checkpoint) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
+
+from ssd_jax.checkpoint import save_checkpoint
+from ssd_jax.configs import SSDConfig
+from ssd_jax.model import SSDModel
+from ssd_jax.params import split_params
+from ssd_jax.training.optim import current_lrs, make_optimizer
+from ssd_jax.training.step import make_train_step
+
+from .build import build_datasets, build_model, param_shardings
+from .checkpointing import TrainCheckpoints
+from .config import TrainConfig, to_dict
+from .data.loader import training_iterator
+from .evaluate import evaluate, save_predictions_png
+from .metrics_log import MetricsLog
+
+log = logging.getLogger("train")
+
+
+@dataclasses.dataclass
+class Session:
+    """One run's configuration, models, device placement, data and mutable training state."""
+
+    cfg: TrainConfig
+    workdir: Path
+    ssd_config: SSDConfig
+    model: SSDModel  # the training model (``remat`` as configured)
+    eval_model: SSDModel
+    tx: optax.GradientTransformation
+    frozen: dict  # {vae_encoder, text_embedding}, on the mesh
+    data_sharding: NamedSharding
+    ckpts: TrainCheckpoints
+    iterator: Any  # grain's DatasetIterator: next() -> a local batch; get_state/set_state
+    eval_set: Any
+    local_batch: int
+    trainable: dict  # {unet, conditional_decoder}
+    opt_state: Any
+    rng: jax.Array
+    step: int = 0  # optimizer steps done
+    start_step: int = 0  # where this process started
+
+    def full_params(self) -> dict:
+        return {**self.frozen, **self.trainable}
+
+    def train_state(self) -> dict:
+        return {"trainable": self.trainable, "opt_state": self.opt_state,
+                "step": jnp.asarray(self.step, jnp.int32), "rng": self.rng}
+
+
+def setup(cfg: TrainConfig, workdir: Path) -> Session:
+    """Devices and mesh, the initial model, the optimizer, the data iterator; writes ``config.json``."""
+    n_dev = jax.device_count()
+    mesh = jax.make_mesh((n_dev,), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
+    log.info("devices: %d x %s; effective batch %d = %d micro x %d accumulation x %d devices",
+             n_dev, jax.devices()[0].platform, cfg.effective_batch, cfg.micro_batch, cfg.accumulation, n_dev)
+    ckpts = TrainCheckpoints(workdir / "checkpoints", cfg.keep)
+    newest = ckpts.newest_meta()
+    if newest is not None and "condition_mask" not in newest[1].get("config", {}):
+        # Runs started before the 3-channel condition trained the mask variant: resume them as such.
+        log.info("the run in %s predates the 3-channel condition: resuming it with condition_mask=true", workdir)
+        cfg = dataclasses.replace(cfg, condition_mask=True)
+    (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+    params, ssd_config = build_model(cfg)
+    trainable, frozen = split_params(params)
+    trainable = jax.device_put(trainable, param_shardings(trainable, mesh, cfg.shard_params))
+    frozen = jax.device_put(frozen, param_shardings(frozen, mesh, cfg.shard_params))
+    tx = make_optimizer(cfg)
+    opt_state = jax.jit(tx.init)(trainable)
+    # Commit every optimizer leaf to the mesh (replicated unless XLA sharded it like its param),
+    # so the step's outputs have the same shardings as its inputs: one compilation, not two.
+    replicated = NamedSharding(mesh, P())
+    opt_state = jax.device_put(opt_state, jax.tree_util.tree_map(
+        lambda x: x.sharding if isinstance(x.sharding, NamedSharding) else replicated, opt_state))
+    datasets, weights, eval_set = build_datasets(cfg, workdir)
+    local_batch = cfg.micro_batch * jax.local_device_count()
+    it = training_iterator(datasets, weights, local_batch, cfg.seed + 1000 * jax.process_index(),
+                           (cfg.density_min, cfg.density_max), cfg.hflip, cfg.skip_corrupt, cfg.num_workers)
+    return Session(cfg, workdir, ssd_config, SSDModel(ssd_config, cfg.dtype, remat=cfg.remat),
+                   SSDModel(ssd_config, cfg.dtype), tx, frozen, NamedSharding(mesh, P("data")), ckpts, it, eval_set,
+                   local_batch, trainable, opt_state, jax.random.PRNGKey(cfg.seed))
+
+
+def restore(s: Session) -> int:
+    """Resume from the latest training checkpoint, if any (its params, optimizer, RNG and data
+    position). Returns the step to start from."""
+    newest = s.ckpts.restore_newest(s.train_state())
+    if newest is not None:
+        latest, state, data_state, meta = newest
+        s.iterator.set_state(data_state)
+        s.trainable, s.opt_state, s.rng = state["trainable"], state["opt_state"], state["rng"]
+        s.step = int(state["step"])
+        if meta.get("config") != to_dict(s.cfg):
+            log.warning("resuming with a config that differs from the checkpoint's")
+        print(f"resuming from step {s.step} ({s.ckpts.directory / str(latest)})", flush=True)
+    s.start_step = s.step
+    return s.step
+
+
+def _scores(ev: dict) -> dict:
+    return {k: v for k, v in ev.items() if k != "examples"}
+
+
+def evaluate_initial(s: Session) -> tuple[dict, list]:
+    """Held-out scores of the initial model (with and without the condition), kept in
+    ``init_eval.json``; a resumed run reads them back. Returns (summary entries, examples)."""
+    cfg, path = s.cfg, s.workdir / "init_eval.json"
+    if s.start_step > 0:
+        prev = json.loads(path.read_text()) if path.is_file() else {}
+        return {k: v for k, v in prev.items() if k.startswith("init")}, []
+    t0 = time.perf_counter()
+    init_eval = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes)
+    init_zero = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes, zero_condition=True)
+    entries = {"start_step": 0, "init": _scores(init_eval), "init_zero_condition": _scores(init_zero)}
+    path.write_text(json.dumps(entries))
+    log.info("evaluated the initial model (%.0f s)", time.perf_counter() - t0)
+    return {k: v for k, v in entries.items() if k.startswith("init")}, init_eval.get("examples", [])
+
+
+class Stopped(Exception):
+    """SIGTERM or SIGINT during training: a checkpoint of the step reached was saved."""
+
+    def __init__(self, step: int, signum: int):
+        super().__init__(f"stopped at step {step}; rerun the same command to resume")
+        self.step, self.signum = step, signum
+
+
+class _StopRequests:
+    """While active, SIGTERM and SIGINT only set a flag; the loop stops at the next step boundary."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._before: dict = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self._before[sig] = signal.signal(sig, self._request)
+        return self
+
+    def _request(self, signum, frame):
+        if self.signum is not None and signum == signal.SIGINT:  # a second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __exit__(self, *exc):
+        for sig, handler in self._before.items():
+            signal.signal(sig, handler)
+        return False
+
+
+def train_loop(s: Session) -> dict:
+    """Optimizer steps from ``s.step`` to ``cfg.steps``: logs every ``log_every``, evaluates every
+    ``eval_every``, saves a training checkpoint every ``save_every`` and at the end. On SIGTERM
+    or SIGINT it saves the step reached and raises :class:`Stopped`."""
+    from tqdm import tqdm
+
+    cfg = s.cfg
+    step_fn = jax.jit(make_train_step(s.model, s.tx), donate_argnums=(0, 1))
+    metrics_log = MetricsLog(s.workdir)
+    bar = tqdm(total=cfg.steps, initial=s.step, disable=not cfg.progress, dynamic_ncols=True, desc="train")
+    losses, first_loss, skipped_total = [], None, 0
+    t0 = t_last = time.perf_counter()
+    samples = 0
+    saved = s.step
+    with _StopRequests() as stop:
+        try:
+            for opt_step in range(s.step, cfg.steps):
+                if stop.signum is not None:
+                    break
+                for _ in range(cfg.accumulation):
+                    local = next(s.iterator)
+                    skipped_total += int(np.sum(local.pop("skipped")))
+                    batch = {k: jax.make_array_from_process_local_data(s.data_sharding, v) for k, v in local.items()}
+                    s.trainable, s.opt_state, m = step_fn(s.trainable, s.opt_state, s.frozen, batch)
+                    samples += s.local_batch * jax.process_count()
+                loss = float(m["loss"])
+                first_loss = loss if first_loss is None else first_loss
+                losses.append(loss)
+                s.step = done = opt_step + 1
+                if done % cfg.log_every == 0 or done == cfg.steps:
+                    now = time.perf_counter()
+                    rate = samples / (now - t_last)
+                    t_last, samples = now, 0
+                    values = {"loss": loss, "grad_norm": float(m["grad_norm"]), "samples_per_s": rate,
+                              **current_lrs(cfg, opt_step), "skipped_samples": skipped_total}
+                    metrics_log.write(done, values)
+                    bar.set_postfix(loss=f"{loss:.4f}", lr=f"{values['lr_decoder']:.2e}", sps=f"{rate:.1f}")
+                bar.update(1)
+                if cfg.eval_every and done % cfg.eval_every == 0 and done != cfg.steps:
+                    ev = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes)
+                    metrics_log.write(done, {f"eval_{k}": v for k, v in _scores(ev).items()})
+                if done % cfg.save_every == 0 or done == cfg.steps:
+                    s.ckpts.save(done, s.train_state(), s.iterator.get_state(), {"config": to_dict(cfg)})
+                    saved = done
+            if stop.signum is not None:
+                if s.step != saved:
+                    s.ckpts.save(s.step, s.train_state(), s.iterator.get_state(), {"config": to_dict(cfg)})
+                raise Stopped(s.step, stop.signum)
+        finally:
+            bar.close()
+            s.ckpts.close()
+            metrics_log.close()
+    log.info("trained %d steps (%.0f s)", cfg.steps - s.start_step, time.perf_counter() - t0)
+    return {"loss_first": first_loss, "loss_last_10": float(np.mean(losses[-10:])) if losses else None,
+            "skipped_samples": skipped_total}
+
+
+def evaluate_final(s: Session, init_examples: list) -> dict:
+    """Held-out scores of the trained model; ``predictions.png`` when there are examples of both."""
+    t0 = time.perf_counter()
+    final = evaluate(s.eval_model, s.full_params(), s.eval_set, s.cfg.synthetic_eval_scenes)
+    final_zero = evaluate(s.eval_model, s.full_params(), s.eval_set, s.cfg.synthetic_eval_scenes, zero_condition=True)
+    if final.get("examples") and init_examples:
+        save_predictions_png(s.workdir / "predictions.png", init_examples, final["examples"])
+    log.info("evaluated the trained model (%.0f s)", time.perf_counter() - t0)
+    return {"final": _scores(final), "final_zero_condition": _scores(final_zero)}
+
+
+def export(s: Session) -> Path:
+    """The trained model as an inference checkpoint, ``workdir/export``."""
+    path = s.workdir / "export"
+    save_checkpoint(path, {**s.frozen, **jax.device_get(s.trainable)}, s.ssd_config, overwrite=True)
+    return path
+
+
+def run(cfg: TrainConfig, workdir: Path) -> dict:
+    """All phases; returns (and writes to ``summary.json``) the run's summary."""
+    workdir = workdir.resolve()
+    workdir.mkdir(parents=True, exist_ok=True)
+    s = setup(cfg, workdir)
+    summary: dict = {"start_step": restore(s)}
+    init_entries, init_examples = evaluate_initial(s)
+    summary.update(init_entries)
+    summary.update(train_loop(s))
+    summary.update(evaluate_final(s, init_examples))
+    summary.update({"steps": s.cfg.steps, "export": str(export(s))})
+    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
