@@ -129,6 +129,12 @@ def test_resume_after_sigkill_is_exact(tmp_path):
     resumed = _run(tmp_path / "killed", *common)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert "resuming from step 12" in resumed.stdout
+    assert "differs" not in resumed.stdout + resumed.stderr
+    assert (tmp_path / "killed" / "predictions.png").is_file()  # the initial examples were kept
+    logged = [json.loads(x)["step"] for x in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
+    assert logged == sorted(set(logged)), logged  # no step logged twice
+    again = _run(tmp_path / "full", *common)  # a finished run
+    assert again.returncode == 0 and "is finished (step 24 of 24): nothing to do" in again.stdout, again.stdout
 
     a_state, a_data = _restore(tmp_path / "full", 24)
     b_state, b_data = _restore(tmp_path / "killed", 24)
@@ -288,3 +294,48 @@ def test_an_unreadable_latest_checkpoint_is_set_aside_and_the_previous_one_used(
     with pytest.raises(TrainCheckpointError, match="no training checkpoint in .* can be read"):
         ckpts.restore_newest(like)
     ckpts.close()
+
+
+def test_synthetic_scenes_are_complete_or_absent(tmp_path):
+    """A first run killed while writing the demo's scenes leaves only a hidden staging folder."""
+    from ssd_jax.runtime.folders import staging_path
+    from train.build import SYNTHETIC_DONE, synthetic_scenes
+
+    cfg = apply_overrides(PRESETS["demo"], SMALL)
+    root = tmp_path / "synthetic"
+    (staging_path(root) / "hypersim").mkdir(parents=True)  # what a kill leaves
+    assert synthetic_scenes(cfg, root) == root
+    assert (root / SYNTHETIC_DONE).is_file() and not staging_path(root).exists()
+    assert len(list((root / "hypersim" / "train").rglob("rgb_*.png"))) == 18
+    assert synthetic_scenes(cfg, root) == root  # reused as it is
+    with pytest.raises(SystemExit, match="written with .* set synthetic_dir= to another folder"):
+        synthetic_scenes(apply_overrides(cfg, ["synthetic_size=48x32"]), root)
+    (tmp_path / "half").mkdir()
+    with pytest.raises(SystemExit, match="is not a complete set of synthetic scenes"):
+        synthetic_scenes(cfg, tmp_path / "half")
+
+
+def test_a_resumed_run_logs_no_step_twice(tmp_path):
+    from train.metrics_log import MetricsLog
+
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps({"step": s, "loss": 1.0}) + "\n" for s in (5, 10, 15, 20))
+                                            + '{"step": 2')  # the last line cut by a kill
+    log = MetricsLog(tmp_path, start_step=12)
+    log.write(15, {"loss": 0.5})
+    log.close()
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["loss"]) for r in rows] == [(5, 1.0), (10, 1.0), (15, 0.5)]
+
+
+def test_config_errors_are_named_and_an_identical_resume_differs_in_nothing():
+    from train.config import config_differences, to_dict
+
+    for bad, message in (("save_every=0", "save_every must be a positive integer"),
+                         ("micro_batch=0", "micro_batch must be a positive integer"),
+                         ("density_max=2", "density_max <= 1"), ("synthetic_size=30x30", "multiple of 8")):
+        with pytest.raises(ValueError, match=message):
+            apply_overrides(PRESETS["demo"], [bad])
+    cfg = PRESETS["paper"]
+    stored = json.loads(json.dumps(to_dict(cfg)))  # as read back from a checkpoint: lists, not tuples
+    assert config_differences(stored, cfg) == []
+    assert config_differences(stored, apply_overrides(cfg, ["steps=5"])) == ["steps: 20000 -> 5"]

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import os
+import shutil
 from pathlib import Path
 
 import jax
@@ -16,6 +19,8 @@ from ssd_jax.configs import SSDConfig, config_from_dict
 from ssd_jax.models.build import init_params
 from ssd_jax.models.conditional_decoder import conditional_decoder_from_vae, has_condition_mask, with_condition_mask
 from ssd_jax.params import TEXT_TOKENS, inference_params
+from ssd_jax.runtime.folders import staging_path
+from ssd_jax.sizes import format_size
 
 from .config import TrainConfig
 from .data.datasets import Hypersim, VirtualKITTI2
@@ -57,17 +62,43 @@ def build_model(cfg: TrainConfig) -> tuple[dict, SSDConfig]:
     return params, dataclasses.replace(config, condition_mask=cfg.condition_mask)
 
 
+SYNTHETIC_DONE = "complete.json"  # written last: what the folder holds
+
+
+def synthetic_scenes(cfg: TrainConfig, root: Path) -> Path:
+    """The demo's synthetic scenes at ``root``, written on first use into a hidden sibling and
+    renamed when complete, so a killed first run leaves nothing half-written to train on."""
+    h, w = cfg.synthetic_size
+    want = {"train_scenes": cfg.synthetic_train_scenes, "eval_scenes": cfg.synthetic_eval_scenes,
+            "size": format_size((h, w)), "seed": cfg.seed}
+    done = root / SYNTHETIC_DONE
+    if done.is_file():
+        have = json.loads(done.read_text())
+        if have != want:
+            raise SystemExit(f"error: {root} holds synthetic scenes written with {have}, not {want}; "
+                             "set synthetic_dir= to another folder")
+        return root
+    if root.exists():
+        raise SystemExit(f"error: {root} exists but is not a complete set of synthetic scenes (no {SYNTHETIC_DONE}; "
+                         "a run killed while writing them?); remove it or set synthetic_dir= to another folder")
+    staging = staging_path(root)
+    if staging.exists():  # a killed first run's
+        shutil.rmtree(staging)
+    log.info("writing %d synthetic training scenes to %s", cfg.synthetic_train_scenes, root)
+    n_street = max(1, cfg.synthetic_train_scenes // 10)
+    write_hypersim_layout(staging / "hypersim", "train", cfg.synthetic_train_scenes - n_street, h, w, cfg.seed)
+    write_hypersim_layout(staging / "hypersim", "val", cfg.synthetic_eval_scenes, h, w, cfg.seed)
+    write_vkitti_layout(staging / "vkitti", n_street, h, w, cfg.seed)
+    (staging / SYNTHETIC_DONE).write_text(json.dumps(want))
+    root.parent.mkdir(parents=True, exist_ok=True)
+    os.rename(staging, root)
+    return root
+
+
 def build_datasets(cfg: TrainConfig, workdir: Path):
     """(train datasets, weights, eval dataset or None)."""
     if cfg.data == "synthetic":
-        root = Path(cfg.synthetic_dir) if cfg.synthetic_dir else workdir / "synthetic"
-        h, w = cfg.synthetic_size
-        if not (root / "hypersim" / "train" / "filename_meta_train.csv").is_file():
-            log.info("writing %d synthetic training scenes to %s", cfg.synthetic_train_scenes, root)
-            n_street = max(1, cfg.synthetic_train_scenes // 10)
-            write_hypersim_layout(root / "hypersim", "train", cfg.synthetic_train_scenes - n_street, h, w, cfg.seed)
-            write_hypersim_layout(root / "hypersim", "val", cfg.synthetic_eval_scenes, h, w, cfg.seed)
-            write_vkitti_layout(root / "vkitti", n_street, h, w, cfg.seed)
+        root = synthetic_scenes(cfg, Path(cfg.synthetic_dir) if cfg.synthetic_dir else workdir / "synthetic")
         train = [Hypersim(root / "hypersim", "train", size=None),
                  VirtualKITTI2(root / "vkitti", crop=False, variations=cfg.vkitti_variations, cameras=cfg.vkitti_cameras)]
         return train, [cfg.hypersim_fraction, 1 - cfg.hypersim_fraction], Hypersim(root / "hypersim", "val", size=None)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from ssd_jax.sizes import parse_size
+from ssd_jax.sizes import format_size, parse_size
 
 from .data.datasets import VKITTI_CAMERAS, VKITTI_VARIATIONS
 
@@ -66,6 +66,28 @@ class TrainConfig:
     eval_every: int = 0  # 0: only at the start and the end
     progress: bool = True
 
+    def __post_init__(self):
+        positive = ("synthetic_train_scenes", "synthetic_eval_scenes", "steps", "micro_batch", "accumulation",
+                    "save_every", "keep", "log_every")
+        for name in positive:
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        for name in ("eval_every", "warmup_steps", "num_workers", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 < self.density_min <= self.density_max <= 1:
+            raise ValueError(f"densities must satisfy 0 < density_min <= density_max <= 1, got "
+                             f"{self.density_min} and {self.density_max}")
+        if not 0 <= self.hypersim_fraction <= 1:
+            raise ValueError(f"hypersim_fraction must be in [0, 1], got {self.hypersim_fraction}")
+        for name in ("lr_decoder", "lr_unet", "adam_eps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if min(self.synthetic_size) < 8 or any(v % 8 for v in self.synthetic_size):
+            raise ValueError(f"synthetic_size must be a multiple of 8 on both sides, got {format_size(self.synthetic_size)}")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"dtype must be float32 or bfloat16, got {self.dtype!r}")
+
     @property
     def effective_batch(self) -> int:
         import jax
@@ -124,3 +146,13 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
 def to_dict(config: TrainConfig) -> dict:
     """JSON-ready (tuples as lists), so a config read back from a checkpoint compares equal."""
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
+
+
+def config_differences(stored: dict, config: TrainConfig) -> list[str]:
+    """``key: stored -> now`` for each key whose value really differs (compared as JSON)."""
+    import json
+
+    now = json.loads(json.dumps(to_dict(config)))
+    stored = json.loads(json.dumps(stored))
+    return [f"{k}: {stored.get(k)!r} -> {now.get(k)!r}" for k in sorted(set(now) | set(stored))
+            if stored.get(k) != now.get(k)]

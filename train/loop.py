@@ -32,7 +32,7 @@ from ssd_jax.training.step import make_train_step
 
 from .build import build_datasets, build_model, param_shardings
 from .checkpointing import TrainCheckpoints
-from .config import TrainConfig, to_dict
+from .config import TrainConfig, config_differences, to_dict
 from .data.loader import training_iterator
 from .evaluate import evaluate, save_predictions_png
 from .metrics_log import MetricsLog
@@ -112,8 +112,9 @@ def restore(s: Session) -> int:
         s.iterator.set_state(data_state)
         s.trainable, s.opt_state, s.rng = state["trainable"], state["opt_state"], state["rng"]
         s.step = int(state["step"])
-        if meta.get("config") != to_dict(s.cfg):
-            log.warning("resuming with a config that differs from the checkpoint's")
+        changed = config_differences(meta.get("config", {}), s.cfg)
+        if changed:
+            log.warning("resuming with a config that differs from the checkpoint's: %s", "; ".join(changed))
         print(f"resuming from step {s.step} ({s.ckpts.directory / str(latest)})", flush=True)
     s.start_step = s.step
     return s.step
@@ -126,17 +127,28 @@ def _scores(ev: dict) -> dict:
 def evaluate_initial(s: Session) -> tuple[dict, list]:
     """Held-out scores of the initial model (with and without the condition), kept in
     ``init_eval.json``; a resumed run reads them back. Returns (summary entries, examples)."""
-    cfg, path = s.cfg, s.workdir / "init_eval.json"
+    cfg, path, examples_path = s.cfg, s.workdir / "init_eval.json", s.workdir / "init_examples.npz"
     if s.start_step > 0:
         prev = json.loads(path.read_text()) if path.is_file() else {}
-        return {k: v for k, v in prev.items() if k.startswith("init")}, []
+        return {k: v for k, v in prev.items() if k.startswith("init")}, _read_examples(examples_path)
     t0 = time.perf_counter()
     init_eval = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes)
     init_zero = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes, zero_condition=True)
     entries = {"start_step": 0, "init": _scores(init_eval), "init_zero_condition": _scores(init_zero)}
     path.write_text(json.dumps(entries))
+    examples = init_eval.get("examples", [])
+    if examples:  # for predictions.png, also after a resume
+        np.savez(examples_path, **{f"{k}_{i}": a for i, ex in enumerate(examples) for k, a in zip(("rgb", "gt", "pred"), ex)})
     log.info("evaluated the initial model (%.0f s)", time.perf_counter() - t0)
-    return {k: v for k, v in entries.items() if k.startswith("init")}, init_eval.get("examples", [])
+    return {k: v for k, v in entries.items() if k.startswith("init")}, examples
+
+
+def _read_examples(path: Path) -> list:
+    if not path.is_file():
+        return []
+    with np.load(path) as z:
+        n = len([k for k in z.files if k.startswith("rgb_")])
+        return [(z[f"rgb_{i}"], z[f"gt_{i}"], z[f"pred_{i}"]) for i in range(n)]
 
 
 class Stopped(Exception):
@@ -178,7 +190,7 @@ def train_loop(s: Session) -> dict:
 
     cfg = s.cfg
     step_fn = jax.jit(make_train_step(s.model, s.tx), donate_argnums=(0, 1))
-    metrics_log = MetricsLog(s.workdir)
+    metrics_log = MetricsLog(s.workdir, s.step)
     bar = tqdm(total=cfg.steps, initial=s.step, disable=not cfg.progress, dynamic_ncols=True, desc="train")
     losses, first_loss, skipped_total = [], None, 0
     t0 = t_last = time.perf_counter()
@@ -245,12 +257,21 @@ def export(s: Session) -> Path:
     return path
 
 
-def run(cfg: TrainConfig, workdir: Path) -> dict:
-    """All phases; returns (and writes to ``summary.json``) the run's summary."""
+def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False) -> dict:
+    """All phases; returns (and writes to ``summary.json``) the run's summary. A finished run
+    (its last step, ``summary.json`` and ``export/`` there) is not evaluated or exported again
+    unless ``redo_final``."""
     workdir = workdir.resolve()
     workdir.mkdir(parents=True, exist_ok=True)
     s = setup(cfg, workdir)
-    summary: dict = {"start_step": restore(s)}
+    start = restore(s)
+    done = workdir / "summary.json"
+    if start >= s.cfg.steps and done.is_file() and (workdir / "export").is_dir() and not redo_final:
+        print(f"the run in {workdir} is finished (step {start} of {s.cfg.steps}): nothing to do "
+              "(--redo-final evaluates and exports it again)", flush=True)
+        s.ckpts.close()
+        return json.loads(done.read_text())
+    summary: dict = {"start_step": start}
     init_entries, init_examples = evaluate_initial(s)
     summary.update(init_entries)
     summary.update(train_loop(s))

@@ -1,14 +1,22 @@
-"""``metrics.jsonl`` (one JSON line per logged step, appended across resumes) and TensorBoard."""
+"""``metrics.jsonl`` (one JSON line per logged step, appended across resumes) and TensorBoard.
+
+A resumed run first drops the rows logged after the step it resumes from (a run killed between
+a log and the next checkpoint logged steps it will log again), so no step appears twice.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 
 class MetricsLog:
-    def __init__(self, workdir: Path):
-        self.file = open(workdir / "metrics.jsonl", "a")
+    def __init__(self, workdir: Path, start_step: int = 0):
+        path = workdir / "metrics.jsonl"
+        if path.is_file():
+            _keep_rows_up_to(path, start_step)
+        self.file = open(path, "a")
         try:
             from tensorboardX import SummaryWriter
 
@@ -28,3 +36,18 @@ class MetricsLog:
         self.file.close()
         if self.tb:
             self.tb.close()
+
+
+def _keep_rows_up_to(path: Path, step: int) -> None:
+    lines = path.read_text().splitlines()
+    kept = []
+    for line in lines:
+        try:
+            if json.loads(line)["step"] <= step:
+                kept.append(line)
+        except (ValueError, KeyError, TypeError):
+            continue  # a line cut by a kill
+    if len(kept) != len(lines):
+        tmp = path.with_name(f".{path.name}.partial")
+        tmp.write_text("".join(f"{x}\n" for x in kept))
+        os.replace(tmp, path)

@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vkitti", help="Virtual KITTI 2 root")
     p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() (multi-host)")
     p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. steps=100 micro_batch=4")
+    p.add_argument("--redo-final", action="store_true",
+                   help="a finished run: evaluate and export it again (otherwise it only prints its summary)")
     p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return p
 
@@ -70,7 +72,7 @@ def main(argv=None) -> int:
         p.error(str(e))
     workdir = args.workdir or Path("runs") / cfg.name
     try:
-        summary = run(cfg, workdir)
+        summary = run(cfg, workdir, args.redo_final)
     except Stopped as e:
         print(str(e), flush=True)
         return 128 + e.signum
