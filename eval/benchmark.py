@@ -88,23 +88,38 @@ def open_run(req: EvalRequest) -> Run:
 
 
 def check_resumable(run: Run) -> None:
-    """Refuse an ``--out`` holding another run's results; record this run's ``run.json``."""
-    out = run.request.out
-    out.mkdir(parents=True, exist_ok=True)
-    run_file = out / "run.json"
+    """Refuse an ``--out`` holding another run's results (or an unreadable ``run.json``)."""
+    run_file = run.request.out / "run.json"
     if run_file.is_file():
-        before = json.loads(run_file.read_text())
+        try:
+            before = json.loads(run_file.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise EvalError(f"{run_file} is not valid JSON ({e}); use another --out") from None
+        if not isinstance(before, dict):
+            raise EvalError(f"{run_file} is not a run record (a JSON object); use another --out")
         diff = {k: (before.get(k), v) for k, v in run.config.items() if before.get(k) != v}
         if diff:
             changes = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in diff.items())
-            raise EvalError(f"{out} holds results of a different run ({changes}); use another --out")
-    run_file.write_text(json.dumps(run.config, indent=2))
+            raise EvalError(f"{run.request.out} holds results of a different run ({changes}); use another --out")
+    elif run.request.out.exists() and not run.request.out.is_dir():
+        raise EvalError(f"--out {run.request.out} is a file, not a folder")
+
+
+def record_run(run: Run) -> None:
+    """``run.json``: written once the method has loaded, so a run that fails before it leaves nothing."""
+    run.request.out.mkdir(parents=True, exist_ok=True)
+    (run.request.out / "run.json").write_text(json.dumps(run.config, indent=2))
 
 
 def pending(run: Run) -> tuple[list[dict], set, list[str]]:
     """(rows already in ``results.csv``, their (setting, name) keys, the images still to score)."""
-    rows = list(read_rows(run.request.out / "results.csv"))
-    done = {(r["setting"], r["name"]) for r in rows}
+    rows, seen = [], set()
+    for r in read_rows(run.request.out / "results.csv"):
+        key = (r["setting"], r["name"])
+        if key not in seen:  # a row twice counts once; rows of other images or settings are kept, not counted
+            rows.append(r)
+            seen.add(key)
+    done = seen
     todo = [n for n in run.names if any((s, n) not in done for s in run.request.settings)]
     if done & run.wanted:
         log.info("resuming: %d of %d results already in %s", len(done & run.wanted), len(run.wanted),
@@ -172,7 +187,18 @@ def score(run: Run, method, rows: list[dict], done: set, todo: list[str]) -> Non
                f"{run.evalset.dataset}", unit="img", disable=not req.progress)
     try:
         for n in todo:
-            s = run.evalset.load(n)
+            try:
+                s = run.evalset.load(n)
+            except LayoutError as e:  # one unreadable sample: recorded, and the rest go on
+                log.warning("%s", e)
+                for setting in req.settings:
+                    if (setting, n) not in done:
+                        row = {"setting": setting, "name": n, "num_points": 0, "mae": float("nan"),
+                               "rmse": float("nan"), "n_pixels": 0, "latency_s": 0.0, "error": f"LayoutError: {e}"}
+                        writer.write(row)
+                        rows.append(row)
+                        bar.update(1)
+                continue
             for setting in req.settings:
                 if (setting, n) in done:
                     continue
@@ -203,12 +229,15 @@ def report(run: Run, summary: dict) -> None:
 
 
 def run(req: EvalRequest) -> dict:
-    """All phases; returns the summary. Raises :class:`EvalError`."""
+    """All phases; returns the summary. Raises :class:`EvalError`. An image that could not be
+    evaluated (unreadable, too few points, no valid GT) is named in the summary's ``not_evaluated``."""
     r = open_run(req)
     check_resumable(r)
     rows, done, todo = pending(r)
     if todo:
-        score(r, load_method(r), rows, done, todo)
+        method = load_method(r)
+        record_run(r)
+        score(r, method, rows, done, todo)
     summary = write_outputs(req.out, r.config, [x for x in rows if (x["setting"], x["name"]) in r.wanted], len(r.wanted))
     report(r, summary)
     return summary

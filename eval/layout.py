@@ -87,10 +87,17 @@ class EvalSet:
     def __init__(self, root: str | Path):
         self.root = Path(root)
         meta = self.root / "meta.json"
+        if not self.root.is_dir():
+            raise LayoutError(f"{self.root} does not exist" if not self.root.exists() else f"{self.root} is not a folder")
         if not meta.is_file():
             raise LayoutError(f"{self.root} is not a prepared evaluation folder (no meta.json): "
                               "run python -m eval.prepare first")
-        self.meta = json.loads(meta.read_text())
+        try:
+            self.meta = json.loads(meta.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise LayoutError(f"{meta} is not valid JSON ({e})") from None
+        if not isinstance(self.meta, dict):
+            raise LayoutError(f"{meta} holds a {type(self.meta).__name__}, not a JSON object")
         try:
             self.protocol = Protocol.from_meta(self.meta)
         except ProtocolError as e:
@@ -103,6 +110,16 @@ class EvalSet:
             if missing:
                 raise LayoutError(f"{len(missing)} image(s) have no {sub}/<name>.npy, e.g. {self.root / sub / missing[0]}.npy")
 
+    def _array(self, sub: str, name: str) -> np.ndarray:
+        path = self.root / sub / f"{name}.npy"
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            raise LayoutError(f"{path} is not a .npy array ({e})") from None
+        if not isinstance(arr, np.ndarray) or arr.ndim != 2 or not np.issubdtype(arr.dtype, np.number):
+            raise LayoutError(f"{path} is not a [H, W] array of metres")
+        return arr.astype(np.float32)
+
     @property
     def dataset(self) -> str:
         return self.meta.get("dataset", self.root.name)
@@ -111,9 +128,14 @@ class EvalSet:
         return len(self.names)
 
     def load(self, name: str) -> Sample:
-        rgb = np.asarray(Image.open(self.root / "rgb" / f"{name}.png").convert("RGB"))
-        sparse = np.load(self.root / "sparse" / f"{name}.npy").astype(np.float32)
-        gt = np.load(self.root / "gt" / f"{name}.npy").astype(np.float32)
+        """Raises :class:`LayoutError` naming the file for an unreadable or mis-shaped sample."""
+        path = self.root / "rgb" / f"{name}.png"
+        try:
+            with Image.open(path) as im:
+                rgb = np.asarray(im.convert("RGB"))
+        except (OSError, ValueError) as e:
+            raise LayoutError(f"{path} is not a readable image ({e})") from None
+        sparse, gt = (self._array(sub, name) for sub in ("sparse", "gt"))
         if sparse.shape != rgb.shape[:2] or gt.shape != self.protocol.gt_size(rgb.shape[:2]):
             raise LayoutError(f"{name}: rgb {rgb.shape[:2]}, sparse {sparse.shape}, gt {gt.shape} do not agree "
                               f"(the {self.protocol.name} protocol scores at {self.protocol.gt_size(rgb.shape[:2])})")

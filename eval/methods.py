@@ -13,7 +13,7 @@ class Interpolation:
     """Barycentric interpolation inside the Delaunay triangulation of the points, 0 outside the hull."""
 
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
-        return barycentric_interpolate(sparse)
+        return barycentric_interpolate(sparse, strict=True)  # degenerate: not evaluated, as SSD's too-few-points
 
 
 class SSD:

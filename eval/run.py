@@ -16,7 +16,8 @@ images after the first call, which compiles and is reported apart.
 ``--num-points`` re-samples the condition from valid GT at each count (seed 2024) instead of using
 the prepared sparse maps. Writes into ``--out``: ``results.csv`` (one row per image and setting,
 appended as it goes: running the same command again resumes), ``summary.json``, ``table.md``
-(the paper's Table 2 layout) and, for a sweep, ``sweep.png``.
+(the paper's Table 2 layout) and, for a sweep, ``sweep.png``. An image that cannot be evaluated
+(unreadable, too few points, no valid GT) is named and the rest go on; the exit code is then 1.
 """
 
 from __future__ import annotations
@@ -77,11 +78,11 @@ def main(argv=None) -> int:
     req = EvalRequest(args.data, args.out, args.method, args.checkpoint, args.processing_resolution,
                       tuple(parse_points(args.num_points)), args.limit, args.dtype, args.name, not args.no_progress)
     try:
-        run(req)
+        summary = run(req)
     except EvalError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    return 0
+    return 1 if any(v["not_evaluated"] for v in summary["settings"].values()) else 0
 
 
 if __name__ == "__main__":

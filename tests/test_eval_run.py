@@ -155,16 +155,35 @@ def test_eval_run_records_images_without_gt_and_bad_input(setup, tmp_path, capsy
     names = sorted(p.stem for p in (data / "gt").glob("*.npy"))
     np.save(data / "gt" / f"{names[0]}.npy", np.zeros((48, 64), np.float32))  # no valid GT
     np.save(data / "sparse" / f"{names[1]}.npy", np.zeros((48, 64), np.float32))  # empty condition
+    (data / "rgb" / f"{names[2]}.png").write_bytes((data / "rgb" / f"{names[2]}.png").read_bytes()[:40])  # truncated
     out = tmp_path / "out"
-    assert run_main(["--data", str(data), "--checkpoint", str(setup / "ckpt"), "--out", str(out),
-                     "--processing-resolution", "64", "--no-progress"]) == 0
+    args = ["--data", str(data), "--checkpoint", str(setup / "ckpt"), "--out", str(out), "--processing-resolution", "64",
+            "--no-progress"]
+    assert run_main(args) == 1  # some images were not evaluated
     st = json.loads((out / "summary.json").read_text())["settings"]["stored"]
-    assert st["images"] == 4 and st["evaluated"] == 2
+    assert st["images"] == 4 and st["evaluated"] == 1
     assert st["not_evaluated"][names[0]] == "no valid GT pixel"
     assert "valid point" in st["not_evaluated"][names[1]]
-    assert "2 not evaluated" in capsys.readouterr().out
+    assert f"{data / 'rgb' / names[2]}.png is not a readable image" in st["not_evaluated"][names[2]]
+    assert "3 not evaluated" in capsys.readouterr().out
+    # The interpolation baseline lists degenerate samples as not evaluated too (< 3 points).
+    assert run_main(["--data", str(data), "--method", "interpolation", "--out", str(tmp_path / "i"), "--no-progress"]) == 1
+    st = json.loads((tmp_path / "i" / "summary.json").read_text())["settings"]["stored"]
+    assert "at least 3 non-collinear" in st["not_evaluated"][names[1]]
+    capsys.readouterr()
+    # Named errors, exit 2, nothing left behind.
     assert run_main(["--data", str(tmp_path / "nowhere"), "--method", "interpolation", "--out", str(out)]) == 2
-    assert "eval.prepare" in capsys.readouterr().err
+    assert f"{tmp_path / 'nowhere'} does not exist" in capsys.readouterr().err
+    garbage = tmp_path / "garbage"
+    shutil.copytree(setup / "data", garbage)
+    (garbage / "meta.json").write_bytes(b"\x00\xff binary")
+    assert run_main(["--data", str(garbage), "--method", "interpolation", "--out", str(tmp_path / "g")]) == 2
+    assert f"{garbage / 'meta.json'} is not valid JSON" in capsys.readouterr().err
+    (out / "run.json").write_text("[1, 2")
+    assert run_main(args) == 2 and f"{out / 'run.json'} is not valid JSON" in capsys.readouterr().err
+    fresh = tmp_path / "fresh"
+    assert run_main(["--data", str(data), "--checkpoint", str(setup / "src"), "--out", str(fresh), "--no-progress"]) == 2
+    assert "convert it first" in capsys.readouterr().err and not (fresh / "run.json").exists()
 
 
 def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_decoder(setup, tmp_path, capsys):

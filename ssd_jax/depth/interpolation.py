@@ -7,19 +7,28 @@ import numpy as np
 from scipy.interpolate import LinearNDInterpolator
 
 
-def barycentric_interpolate(sparse: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+class DegeneratePoints(ValueError):
+    """Fewer than 3 points, or all collinear: no triangulation."""
+
+
+def barycentric_interpolate(sparse: np.ndarray, valid: np.ndarray | None = None, strict: bool = False) -> np.ndarray:
     """``[H, W]`` sparse metres (0 = missing) -> dense ``[H, W]`` float32, 0 outside the hull.
 
-    Fewer than 3 points (or all collinear) cannot be triangulated: the result is all 0.
+    Fewer than 3 points (or all collinear) cannot be triangulated: the result is all 0, or with
+    ``strict`` :class:`DegeneratePoints` is raised (a benchmark lists the sample as not evaluated).
     """
     sparse = np.asarray(sparse, np.float64)
     valid = (sparse > 0) & np.isfinite(sparse) if valid is None else np.asarray(valid, bool)
     ys, xs = np.nonzero(valid)
     if len(ys) < 3:
+        if strict:
+            raise DegeneratePoints(f"{len(ys)} sparse point(s): at least 3 non-collinear ones are needed to interpolate")
         return np.zeros(sparse.shape, np.float32)
     try:
         interp = LinearNDInterpolator(np.stack([ys, xs], 1).astype(np.float64), sparse[ys, xs], fill_value=0.0)
     except Exception:  # scipy.spatial.QhullError: degenerate (collinear) point sets
+        if strict:
+            raise DegeneratePoints(f"the {len(ys)} sparse points are collinear: no triangulation") from None
         return np.zeros(sparse.shape, np.float32)
     gy, gx = np.mgrid[0:sparse.shape[0], 0:sparse.shape[1]]
     return interp(gy, gx).astype(np.float32)
