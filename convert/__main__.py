@@ -16,7 +16,7 @@ from ssd_jax.runtime.cli_logging import setup_logging
 from .pipeline_folder import export_pipeline, import_pipeline
 from .safetensors_io import CheckpointFormatError
 from .text_embedding import EmbeddingError
-from .weights import CheckpointMismatchError
+from .weights import CheckpointMismatchError, NonFiniteWeightsError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
         else:
             out = export_pipeline(args.export, args.out, args.force)
             print(f"wrote diffusers-style folder {out}")
-    except (CheckpointFormatError, CheckpointMismatchError, CheckpointError, ConfigError, EmbeddingError,
+    except (CheckpointFormatError, CheckpointMismatchError, CheckpointError, ConfigError, EmbeddingError, NonFiniteWeightsError,
             FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

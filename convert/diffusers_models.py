@@ -13,7 +13,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ssd_jax.configs import UNetConfig, VAEConfig, config_from_dict
+from ssd_jax.configs import ConfigError, UNetConfig, VAEConfig, config_from_dict
 from ssd_jax.models.build import param_shapes
 
 from .safetensors_io import find_weights, read_config, write_model_folder
@@ -23,7 +23,10 @@ from .weights import check_params, flax_to_torch, torch_to_flax
 def load_model(folder: str | Path, variant: str | None = None,
                dtype: np.dtype | None = np.float32) -> tuple[VAEConfig | UNetConfig, dict]:
     folder = Path(folder)
-    config = config_from_dict(read_config(folder))
+    try:
+        config = config_from_dict(read_config(folder))
+    except ConfigError as e:
+        raise ConfigError(f"{folder / 'config.json'}: {e}") from None
     state = find_weights(folder, variant)
     params = torch_to_flax(state, param_shapes(config), what=f"checkpoint {folder}", dtype=dtype,
                            loader=state.__getitem__)

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax.checkpoint import load_checkpoint, save_checkpoint
-from ssd_jax.configs import SchedulerConfig, SSDConfig, VAEConfig
+from ssd_jax.configs import ConfigError, SchedulerConfig, SSDConfig, VAEConfig
 from ssd_jax.models.conditional_decoder import (
     condition_channels,
     conditional_decoder_from_vae,
@@ -28,7 +28,7 @@ from ssd_jax.params import inference_params, vae_params
 from ssd_jax.runtime.folders import publish_folder, recover, staging_path
 
 from .diffusers_models import load_model, save_model
-from .safetensors_io import CheckpointFormatError, find_weights, read_config, write_model_folder
+from .safetensors_io import CheckpointFormatError, find_weights, read_config, read_json_object, write_model_folder
 from .text_embedding import EmbeddingError, check_embedding, empty_prompt_embedding, load_embedding_file
 from .weights import flax_to_torch, torch_to_flax
 
@@ -75,7 +75,10 @@ def import_pipeline(src: str | Path, out: str | Path, text_embedding: str | Path
     sched_file = src / "scheduler" / "scheduler_config.json"
     if not sched_file.is_file():
         raise CheckpointFormatError(f"{sched_file} is missing: the single step needs the scheduler's alpha_bar")
-    scheduler = SchedulerConfig.from_diffusers(json.loads(sched_file.read_text()))
+    try:
+        scheduler = SchedulerConfig.from_diffusers(read_json_object(sched_file))
+    except ConfigError as e:
+        raise ConfigError(f"{sched_file}: {e}") from None
     vae_cfg, vae = load_model(src / "vae", variant)
     unet_cfg, unet = load_model(src / "unet", variant)
     dim = SSDConfig(vae_cfg, unet_cfg, scheduler).text_embedding_dim

@@ -72,10 +72,18 @@ def read_config(folder: str | Path) -> dict:
     cfg = folder / "config.json"
     if not cfg.is_file():
         raise CheckpointFormatError(f"{folder} has no config.json: not a diffusers model folder")
+    return read_json_object(cfg)
+
+
+def read_json_object(cfg: Path) -> dict:
+    """A JSON file holding an object; anything else raises :class:`CheckpointFormatError` naming it."""
     try:
-        return json.loads(cfg.read_text())
-    except json.JSONDecodeError as e:
+        raw = json.loads(cfg.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointFormatError(f"{cfg} is not valid JSON: {e}") from None
+    if not isinstance(raw, dict):
+        raise CheckpointFormatError(f"{cfg} holds a JSON {type(raw).__name__}, not an object")
+    return raw
 
 
 def find_weights(folder: str | Path, variant: str | None = None) -> LazyStateDict:

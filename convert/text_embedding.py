@@ -31,7 +31,13 @@ def load_embedding_file(path: str | Path, dim: int) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise EmbeddingError(f"text embedding file {path} does not exist")
-    emb = np.load(path)
+    try:
+        emb = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise EmbeddingError(f"text embedding file {path} is not a .npy array ({e})") from None
+    if not isinstance(emb, np.ndarray) or not np.issubdtype(emb.dtype, np.floating):
+        raise EmbeddingError(f"text embedding file {path} must hold a float [77, {dim}] array, "
+                             f"got {getattr(emb, 'dtype', type(emb).__name__)}")
     if emb.ndim == 3 and emb.shape[0] == 1:
         emb = emb[0]
     check_embedding(emb, dim, str(path))

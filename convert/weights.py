@@ -15,6 +15,10 @@ import numpy as np
 from flax import traverse_util
 
 
+class NonFiniteWeightsError(ValueError):
+    """Weights holding NaN or inf: a corrupt or diverged checkpoint, refused at conversion."""
+
+
 class CheckpointMismatchError(ValueError):
     """A checkpoint does not fit the model: lists every missing, unexpected and mis-shaped key."""
 
@@ -97,7 +101,7 @@ def torch_to_flax(state: Mapping[str, Any], target: Mapping, what: str = "checkp
         else:
             used_as[key] = src
     missing = sorted(k for k in by_key if k not in used_as)
-    out = {}
+    out, nonfinite = {}, []
     for key, src in used_as.items():
         path = by_key[key]
         w = np.asarray(loader(src) if loader is not None else state[src])
@@ -109,9 +113,14 @@ def torch_to_flax(state: Mapping[str, Any], target: Mapping, what: str = "checkp
             continue
         if dtype is not None and w.dtype != dtype:
             w = w.astype(dtype)
+        if np.issubdtype(w.dtype, np.floating) and not np.all(np.isfinite(w)):
+            nonfinite.append(f"{src} ({int((~np.isfinite(w)).sum())} of {w.size})")
         out[path] = np.ascontiguousarray(w)
     if missing or unexpected or misshaped:
         raise CheckpointMismatchError(what, missing, sorted(unexpected), sorted(misshaped))
+    if nonfinite:
+        raise NonFiniteWeightsError(f"{what}: NaN or inf in {len(nonfinite)} tensor(s): {', '.join(sorted(nonfinite)[:5])}"
+                                    + (" ..." if len(nonfinite) > 5 else ""))
     return traverse_util.unflatten_dict(out)
 
 

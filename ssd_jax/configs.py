@@ -56,7 +56,41 @@ def _parse(cls, raw: Mapping[str, Any], fixed: Mapping[str, tuple], class_name: 
                 )
         else:
             raise ConfigError(f"{what} config option {key!r} is unknown to ssd_jax")
+    types = {f.name: f.type for f in dataclasses.fields(cls)}
+    for key, value in kwargs.items():
+        if not _is_a(value, str(types[key])):
+            raise ConfigError(f"{what} config option {key}={value!r} is not a {types[key]}")
     return cls(**kwargs)
+
+
+def _is_a(value: Any, annotation: str) -> bool:
+    """Whether a JSON value fits a field annotation of this module (``int``, ``float``, ``str``,
+    ``bool``, ``tuple[X, ...]``, ``tuple[X, Y]``, ``A | B``; ``Any`` and others: anything)."""
+    alternatives, depth, start = [], 0, 0
+    for i, ch in enumerate(annotation + "|"):
+        depth += {"[": 1, "]": -1}.get(ch, 0)
+        if ch == "|" and depth == 0:
+            alternatives.append(annotation[start:i].strip())
+            start = i + 1
+    for alt in alternatives:
+        if alt == "bool":
+            ok = isinstance(value, bool)
+        elif alt == "int":
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif alt == "float":
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif alt == "str":
+            ok = isinstance(value, str)
+        elif alt.startswith("tuple[") and alt.endswith(", ...]"):
+            ok = isinstance(value, tuple) and all(_is_a(v, alt[6:-6]) for v in value)
+        elif alt.startswith("tuple["):
+            parts = [x.strip() for x in alt[6:-1].split(",")]
+            ok = isinstance(value, tuple) and len(value) == len(parts) and all(map(_is_a, value, parts))
+        else:
+            ok = True
+        if ok:
+            return True
+    return False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,6 +257,8 @@ class UNetConfig:
 
 def config_from_dict(raw: Mapping[str, Any]) -> VAEConfig | UNetConfig:
     """Typed config for a diffusers model config dict, chosen by its ``_class_name``."""
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"a model config must be a JSON object, got a {type(raw).__name__}")
     name = raw.get("_class_name")
     for cls in (VAEConfig, UNetConfig):
         if name == cls.CLASS_NAME:
@@ -239,9 +275,12 @@ def load_config(path: str | Path) -> VAEConfig | UNetConfig:
         raise FileNotFoundError(f"no diffusers config at {path}")
     try:
         raw = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{path} is not valid JSON: {e}") from None
-    return config_from_dict(raw)
+    try:
+        return config_from_dict(raw)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,6 +330,10 @@ class SchedulerConfig:
                 raise ConfigError("scheduler rescale_betas_zero_snr=True is not implemented")
             elif key not in _SAMPLING_ONLY and key not in ("trained_betas", "rescale_betas_zero_snr"):
                 raise ConfigError(f"scheduler config option {key!r} is unknown to ssd_jax")
+        types = {f.name: f.type for f in dataclasses.fields(cls)}
+        for key, value in kwargs.items():
+            if not _is_a(value, str(types[key])):
+                raise ConfigError(f"scheduler config option {key}={value!r} is not a {types[key]}")
         return cls(**kwargs)
 
     def to_dict(self) -> dict[str, Any]:

@@ -22,6 +22,7 @@ import numpy as np
 from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint
 from .configs import SSDConfig
 from .model import METHODS, SSDModel
+from .runtime.memory import free_bytes, needed_bytes
 from .sizes import format_size
 
 log = logging.getLogger(__name__)
@@ -127,6 +128,9 @@ def prepare_sparse(sparse: Any, hw: tuple[int, int], min_points: int = 2) -> tup
         log.warning("sparse depth: %d NaN/inf and %d negative value(s) treated as missing", n_nan, n_neg)
     valid = ~bad & (arr > 0)
     n = int(valid.sum())
+    if n and float(np.median(arr[valid])) > 1000:
+        log.warning("sparse depth: the median point is %.0f; it looks like millimetres, and the pipeline takes "
+                    "metres", float(np.median(arr[valid])))
     if n < min_points:
         raise InputError(f"sparse depth has {n} valid point(s); at least {min_points} are needed to fit "
                          "scale and shift" + (" (all were NaN/inf/negative)" if bad.any() and n == 0 else ""))
@@ -183,6 +187,20 @@ class Pipeline:
         self.processing_resolution = processing_resolution
         self.method = method
         self._predict = jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))
+        self._compiled: dict = {}  # (input shapes, processing size) -> compiled forward
+
+    def _compiled_for(self, args: tuple, size: tuple[int, int]):
+        """The forward compiled for these shapes, after checking that it fits in free memory."""
+        key = (tuple(a.shape for a in args[1:]), size)
+        if key not in self._compiled:
+            compiled = self._predict.lower(*args, crop=size).compile()
+            need, free = needed_bytes(compiled), free_bytes(jax.devices()[0])
+            if need is not None and free is not None and need > free:
+                raise InputError(f"at processing size {format_size(size)} the forward needs {need / 2**30:.1f} GiB "
+                                 f"beyond the weights, and {free / 2**30:.1f} GiB are free: lower the processing "
+                                 f"resolution (the default is {DEFAULT_PROCESSING_RESOLUTION})")
+            self._compiled[key] = compiled
+        return self._compiled[key]
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, dtype: Any = jnp.float32,
@@ -218,8 +236,9 @@ class Pipeline:
         psize = (padded(size[0]), padded(size[1]))
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
         rgb_proc = resize_and_pad(jnp.asarray(rgb[None]), size, psize)
-        out, rel, degenerate = self._predict(self.params, rgb_proc, jnp.asarray(grid[None]), jnp.asarray(grid_valid[None]),
-                                             jnp.asarray(depth[None]), jnp.asarray(valid[None]), crop=size)
+        args = (self.params, rgb_proc, jnp.asarray(grid[None]), jnp.asarray(grid_valid[None]),
+                jnp.asarray(depth[None]), jnp.asarray(valid[None]))
+        out, rel, degenerate = self._compiled_for(args, size)(*args)
         degenerate = bool(np.asarray(degenerate)[0])
         if degenerate:
             log.warning("the prediction is constant over the sparse points: depth set to their mean")

@@ -335,3 +335,72 @@ def test_bad_files_are_named_and_16_bit_images_are_scaled(pipe, tmp_path):
     want = np.round(grey16 / 257.0).astype(np.uint8).astype(np.float32) / 127.5 - 1.0
     np.testing.assert_array_equal(got[..., 0], want)
     assert np.array_equal(got[..., 0], got[..., 2]) and 0.4 < float((got > 0).mean()) < 0.6
+
+
+def test_converter_names_every_bad_file(tmp_path, capsys):
+    import shutil
+
+    from safetensors.numpy import load_file, save_file
+
+    src = tmp_path / "src"
+    make_random_pipeline(src, tiny=True, text_encoder=False, seed=5)
+    emb = src / "text_embedding.npy"
+
+    def convert(source=src, embedding=emb):
+        code = convert_main(["--src", str(source), "--out", str(tmp_path / "out"), "--text-embedding", str(embedding)])
+        return code, capsys.readouterr().err
+
+    def variant(name, edit):
+        d = tmp_path / name
+        shutil.copytree(src, d)
+        edit(d)
+        return d
+
+    cases = {
+        "binary config": (variant("bin", lambda d: (d / "unet" / "config.json").write_bytes(b"\x89PNG\x00\xff")),
+                          "unet/config.json is not valid JSON"),
+        "list config": (variant("list", lambda d: (d / "vae" / "config.json").write_text("[1, 2]")),
+                        "vae/config.json holds a JSON list, not an object"),
+        "wrong type": (variant("type", lambda d: (d / "vae" / "config.json").write_text(json.dumps(
+            {**json.loads((src / "vae" / "config.json").read_text()), "layers_per_block": "two"}))),
+            "vae/config.json: VAE config option layers_per_block='two' is not a int"),
+        "scheduler list": (variant("sched", lambda d: (d / "scheduler" / "scheduler_config.json").write_text("[]")),
+                           "scheduler_config.json holds a JSON list"),
+        "scheduler type": (variant("stype", lambda d: (d / "scheduler" / "scheduler_config.json").write_text(
+            json.dumps({"beta_start": "small"}))), "scheduler config option beta_start='small' is not a float"),
+    }
+    for name, (folder, message) in cases.items():
+        code, err = convert(folder)
+        assert code == 2 and message in err and "Traceback" not in err, (name, err)
+    (tmp_path / "emb.txt").write_text("not an array")
+    np.save(tmp_path / "int_emb.npy", np.zeros((77, 32), np.int64))
+    for bad, message in ((tmp_path / "emb.txt", "is not a .npy array"), (tmp_path / "int_emb.npy", "must hold a float")):
+        code, err = convert(embedding=bad)
+        assert code == 2 and message in err, err
+
+    def poison(d):
+        weights = next((d / "unet").glob("*.safetensors"))
+        state = load_file(weights)
+        key = sorted(state)[0]
+        state[key] = state[key].copy()
+        state[key].flat[0] = np.nan
+        save_file(state, weights)
+
+    code, err = convert(variant("nan", poison))
+    assert code == 2 and "NaN or inf in 1 tensor(s)" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_input_too_large_for_free_memory_is_refused_before_it_runs(setup, monkeypatch, caplog):
+    import ssd_jax.pipeline as pipeline_module
+    from ssd_jax.runtime.memory import free_bytes
+
+    assert free_bytes(__import__("jax").devices()[0]) > 0
+    pipe = Pipeline.from_checkpoint(setup / "ckpt", processing_resolution=48)
+    monkeypatch.setattr(pipeline_module, "free_bytes", lambda device: 1000)
+    with pytest.raises(InputError, match=r"at processing size 48x32 the forward needs .* GiB beyond the weights"):
+        pipe(np.zeros((32, 48, 3), np.uint8), _sparse(32, 48))
+    monkeypatch.undo()
+    with caplog.at_level(logging.WARNING):
+        pipe(np.zeros((32, 48, 3), np.uint8), _sparse(32, 48) * 1000)  # millimetres
+    assert "looks like millimetres" in caplog.text
