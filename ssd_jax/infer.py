@@ -143,6 +143,15 @@ def main(argv=None) -> int:
         print(f"{len(pairs) - len(todo)} of {len(pairs)} sample(s) already have their outputs: skipped")
     if not todo:
         return 0
+    if len(pairs) == 1:  # one sample: read and check it before the model loads (seconds, not a minute)
+        from .pipeline import prepare_image, prepare_sparse
+
+        image, sparse = todo[0][:2]
+        try:
+            prepare_sparse(sparse, prepare_image(image).shape[:2])
+        except InputError as e:
+            print(f"error: {image}: {e}", file=sys.stderr)
+            return 2
     try:
         pipe = Pipeline.from_checkpoint(args.checkpoint, dtype=args.dtype,
                                         processing_resolution=args.processing_resolution, method=args.method)

@@ -286,6 +286,10 @@ def test_infer_never_overwrites_an_input_or_an_unforced_output(setup, tmp_path, 
     assert infer_main(base + ["--image", str(img), "--sparse", str(sp), "--out", str(tmp_path)]) == 2
     assert "is a folder" in capsys.readouterr().err
     assert not list(tmp_path.glob(".*.partial"))
+    # One sample is read and checked before the model loads: the input's error, not the checkpoint's.
+    assert infer_main(["--checkpoint", str(tmp_path / "no_ckpt"), "--image", str(img), "--sparse", str(img),
+                       "--out", str(tmp_path / "y.npy")]) == 2
+    assert f"sparse depth file {img} is not a .npy array" in capsys.readouterr().err
 
 
 def test_infer_folder_mode_goes_on_past_a_bad_sample_and_continues_a_run(setup, tmp_path, capsys):

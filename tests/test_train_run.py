@@ -339,3 +339,25 @@ def test_config_errors_are_named_and_an_identical_resume_differs_in_nothing():
     stored = json.loads(json.dumps(to_dict(cfg)))  # as read back from a checkpoint: lists, not tuples
     assert config_differences(stored, cfg) == []
     assert config_differences(stored, apply_overrides(cfg, ["steps=5"])) == ["steps: 20000 -> 5"]
+
+
+def test_a_full_disk_is_named_and_the_older_checkpoint_stays(tmp_path, monkeypatch):
+    import errno
+
+    import jax.numpy as jnp
+
+    from train.checkpointing import TrainCheckpointError, TrainCheckpoints
+
+    ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
+    state = {"w": jnp.ones(4, jnp.float32), "step": jnp.asarray(1, jnp.int32)}
+    ckpts.save(1, state, {"pos": 1}, {"config": {}})
+
+    def full(*args, **kwargs):
+        raise RuntimeError("save failed") from OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(ckpts.manager, "save", full)
+    with pytest.raises(TrainCheckpointError, match=rf"no space left on device while saving step 2 \(in {tmp_path / 'c'}\)"):
+        ckpts.save(2, state, {"pos": 2}, {"config": {}})
+    monkeypatch.undo()
+    assert ckpts.restore_newest(state)[0] == 1
+    ckpts.close()

@@ -10,6 +10,7 @@ readable one is used.
 
 from __future__ import annotations
 
+import errno
 import logging
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,19 @@ class TrainCheckpointError(Exception):
     """No training checkpoint in the folder can be read."""
 
 
+def _no_space(error: BaseException | None) -> bool:
+    """Whether ``error`` or one it was raised from is ENOSPC (Orbax wraps errors of its threads)."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        if isinstance(error, OSError) and error.errno == errno.ENOSPC:
+            return True
+        if "No space left on device" in str(error):
+            return True
+        error = error.__cause__ or error.__context__
+    return False
+
+
 class TrainCheckpoints:
     def __init__(self, directory: str | Path, keep: int):
         self.directory = Path(directory).resolve()
@@ -34,10 +48,17 @@ class TrainCheckpoints:
         return self.manager.latest_step()
 
     def save(self, step: int, state: Any, data_state: dict, meta: dict) -> None:
-        self.manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state), meta=ocp.args.JsonSave(meta)),
-            force=True)
-        self.manager.wait_until_finished()
+        """Raises :class:`TrainCheckpointError` on a full disk (the older checkpoints stay whole:
+        a step is written to a temporary folder first)."""
+        try:
+            self.manager.save(step, args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state),
+                meta=ocp.args.JsonSave(meta)), force=True)
+            self.manager.wait_until_finished()
+        except Exception as e:
+            if _no_space(e):
+                raise TrainCheckpointError(f"no space left on device while saving step {step} (in {self.directory})") from None
+            raise
 
     def meta(self, step: int) -> dict:
         """The run config and the rest of a step's ``meta``, without its arrays."""
