@@ -20,9 +20,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from .configs import SSDConfig
+from .configs import ConfigError, SSDConfig
 from .models.conditional_decoder import has_condition_mask
-from .params import GROUPS, missing_groups
+from .params import GROUPS, inference_param_shapes, missing_groups
 from .runtime.folders import publish_folder, recover, staging_path
 
 FORMAT, VERSION = "ssd-jax", 2
@@ -107,14 +107,36 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
 
     path = Path(path).resolve()
     meta = read_meta(path)
-    config = SSDConfig.from_dict(meta["config"])
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
-        restored = ckpt.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
-    params = restored["params"]
+    try:
+        config = SSDConfig.from_dict(meta["config"])
+    except (ConfigError, KeyError, TypeError, AttributeError) as e:
+        raise CheckpointError(f"checkpoint {path}: its meta holds no valid model config ({type(e).__name__}: {e})") from None
+    try:
+        with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
+            restored = ckpt.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
+        params = restored["params"]
+    except Exception as e:  # Orbax/TensorStore raise many types for a missing or truncated file
+        reason = str(e).strip().splitlines()[0][:300] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"checkpoint {path} is unreadable: a file is missing or truncated ({reason})") from None
     missing = missing_groups(params)
     if missing:
         raise CheckpointError(f"checkpoint {path} lacks the param group(s) {missing}")
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"checkpoint {path}: its meta says condition_mask={config.condition_mask} but the "
                               "conditional decoder's conv_in does not match")
+    mismatched = _shape_mismatches(params, inference_param_shapes(config))
+    if mismatched:
+        raise CheckpointError(f"checkpoint {path}: its params do not match the model its meta describes "
+                              f"({len(mismatched)} difference(s), e.g. {'; '.join(mismatched[:3])})")
     return dict(params), config
+
+
+def _shape_mismatches(params: Mapping, shapes: Mapping) -> list[str]:
+    from flax import traverse_util
+
+    have = {"/".join(k): tuple(np.shape(v)) for k, v in traverse_util.flatten_dict(dict(params)).items()}
+    want = {"/".join(k): tuple(v.shape) for k, v in traverse_util.flatten_dict(dict(shapes)).items()}
+    out = [f"{k}: missing" for k in sorted(set(want) - set(have))]
+    out += [f"{k}: unexpected" for k in sorted(set(have) - set(want))]
+    out += [f"{k}: {have[k]} in the file, {want[k]} in the model" for k in sorted(set(have) & set(want)) if have[k] != want[k]]
+    return out

@@ -408,3 +408,33 @@ def test_an_input_too_large_for_free_memory_is_refused_before_it_runs(setup, mon
     with caplog.at_level(logging.WARNING):
         pipe(np.zeros((32, 48, 3), np.uint8), _sparse(32, 48) * 1000)  # millimetres
     assert "looks like millimetres" in caplog.text
+
+
+def test_a_damaged_checkpoint_is_named_wherever_it_is_loaded(setup, tmp_path, capsys):
+    import shutil
+
+    from train.build import build_model
+    from train.config import PRESETS, apply_overrides
+
+    truncated = tmp_path / "truncated"
+    shutil.copytree(setup / "ckpt", truncated)
+    arrays = sorted((p for p in (truncated / "params").rglob("*") if p.is_file() and p.stat().st_size > 1000),
+                    key=lambda p: -p.stat().st_size)
+    arrays[0].write_bytes(arrays[0].read_bytes()[:100])
+    mismatched = tmp_path / "mismatched"
+    shutil.copytree(setup / "ckpt", mismatched)
+    meta_file = mismatched / "meta" / "metadata"
+    meta = json.loads(meta_file.read_text())
+    meta["config"]["unet"]["block_out_channels"] = [2 * c for c in meta["config"]["unet"]["block_out_channels"]]
+    meta_file.write_text(json.dumps(meta))
+    for ckpt, message in ((truncated, "is unreadable: a file is missing or truncated"),
+                          (mismatched, "its params do not match the model its meta describes")):
+        with pytest.raises(CheckpointError, match=message):
+            load_checkpoint(ckpt)
+        with pytest.raises(CheckpointError, match=message):  # train --init
+            build_model(apply_overrides(PRESETS["paper"], [f"init={ckpt}"]))
+        img, sp = setup / "imgs" / "a.png", setup / "sparse" / "a.npy"
+        assert infer_main(["--checkpoint", str(ckpt), "--image", str(img), "--sparse", str(sp),
+                           "--out", str(tmp_path / "o.npy")]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import jax
 
+from ssd_jax.checkpoint import CheckpointError
 from ssd_jax.runtime import compile_cache, cpu_process
 from ssd_jax.runtime.cli_logging import setup_logging
 
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
     except Stopped as e:
         print(str(e), flush=True)
         return 128 + e.signum
-    except TrainCheckpointError as e:
+    except (TrainCheckpointError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print_summary(summary)
