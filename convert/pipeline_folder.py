@@ -112,7 +112,7 @@ def import_pipeline(src: str | Path, out: str | Path, text_embedding: str | Path
 def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = False) -> Path:
     """ssd-jax checkpoint -> diffusers-style folder (vae/, unet/, scheduler/, conditional_decoder/
     in the torch reference format, text_embedding.npy)."""
-    out = Path(out)
+    out = Path(out).resolve()  # a symlinked folder: its target is replaced, not the link
     recover(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it (only what the export "

@@ -26,6 +26,9 @@ from .sampling import SEED, sparse_from_gt
 log = logging.getLogger("eval")
 
 
+UNREADABLE = "unreadable sample: "
+
+
 class EvalError(Exception):
     """A run that cannot start; the message names the file and the problem."""
 
@@ -116,6 +119,8 @@ def pending(run: Run) -> tuple[list[dict], set, list[str]]:
     rows, seen = [], set()
     for r in read_rows(run.request.out / "results.csv"):
         key = (r["setting"], r["name"])
+        if r["error"].startswith(UNREADABLE):
+            continue  # an unreadable sample is tried again (the user may have fixed the file)
         if key not in seen:  # a row twice counts once; rows of other images or settings are kept, not counted
             rows.append(r)
             seen.add(key)
@@ -194,7 +199,8 @@ def score(run: Run, method, rows: list[dict], done: set, todo: list[str]) -> Non
                 for setting in req.settings:
                     if (setting, n) not in done:
                         row = {"setting": setting, "name": n, "num_points": 0, "mae": float("nan"),
-                               "rmse": float("nan"), "n_pixels": 0, "latency_s": 0.0, "error": f"LayoutError: {e}"}
+                               "rmse": float("nan"), "n_pixels": 0, "latency_s": float("nan"),
+                               "error": f"{UNREADABLE}{e}"}
                         writer.write(row)
                         rows.append(row)
                         bar.update(1)

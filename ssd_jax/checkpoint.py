@@ -49,11 +49,14 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     missing = missing_groups(params)
     if missing:
         raise CheckpointError(f"params lack the group(s) {missing}")
-    recover(path)
+    primary = jax.process_index() == 0  # on several hosts, one renames and deletes
+    if primary:
+        recover(path)
+    _sync(f"recover {path}")
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
     target = staging_path(path) if path.exists() else path  # the old copy stays whole until the new one is
-    if target != path and target.exists():  # a killed save's
+    if primary and target != path and target.exists():  # a killed save's
         shutil.rmtree(target)
     tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in GROUPS})
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
@@ -61,9 +64,17 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict(), "decoder_is_vae": bool(decoder_is_vae)}
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
         ckpt.save(target, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
-    if target != path:
+    if target != path and primary:
         publish_folder(target, path)  # replaces only what the save wrote; a user's other files stay
+    _sync(f"publish {path}")
     return path
+
+
+def _sync(what: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"ssd_jax {what}")
 
 
 def read_meta(path: str | Path) -> dict:
@@ -78,8 +89,10 @@ def read_meta(path: str | Path) -> dict:
         raise CheckpointError(f"{path} is not an ssd-jax checkpoint{hint}")
     try:
         meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{meta_file} is corrupt: {e}") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{meta_file} is corrupt: a JSON {type(meta).__name__}, not an object")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a checkpoint of format {meta.get('format')!r}, not {FORMAT!r}")
     if meta.get("version") not in READABLE_VERSIONS:

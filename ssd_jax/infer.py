@@ -66,6 +66,13 @@ def _check_outputs(pairs, inputs: list[Path], force: bool, skip_existing: bool) 
     protected = {p.resolve() for p in inputs}
     for image, sparse, out, vis in pairs:
         protected.update({image.resolve(), sparse.resolve()})
+    written: dict[Path, Path] = {}
+    for image, _, *outputs in pairs:
+        for o in outputs:
+            if o is not None and o.resolve() in written:
+                raise UsageError(f"{written[o.resolve()]} and {image} would both write {o}: rename one of them")
+            if o is not None:
+                written[o.resolve()] = image
     todo = []
     for sample in pairs:
         outputs = [o for o in sample[2:] if o is not None]
@@ -75,7 +82,7 @@ def _check_outputs(pairs, inputs: list[Path], force: bool, skip_existing: bool) 
         existing = [o for o in outputs if o.exists()]
         if existing and skip_existing and all(o.exists() for o in outputs):
             continue
-        if existing and not force:
+        if existing and not force and not skip_existing:  # --skip-existing redoes a sample left half-written
             raise UsageError(f"{existing[0]} exists; pass --force to replace it"
                              + (" or --skip-existing to continue a folder run" if len(pairs) > 1 else ""))
         todo.append(sample)
@@ -172,9 +179,14 @@ def main(argv=None) -> int:
                   "nothing written", file=sys.stderr)
             failures += 1
             continue
-        _save_atomic(out, lambda f: _write_npy(f, depth))
-        if vis:
-            _save_atomic(vis, lambda f: save_depth_png(f, depth))
+        try:
+            _save_atomic(out, lambda f: _write_npy(f, depth))
+            if vis:
+                _save_atomic(vis, lambda f: save_depth_png(f, depth))
+        except OSError as e:
+            print(f"error: {image}: could not write its output ({e})", file=sys.stderr)
+            failures += 1
+            continue
         print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "
               f"-> {out} ({time.perf_counter() - t0:.2f} s)")
     if failures:

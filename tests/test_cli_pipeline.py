@@ -313,6 +313,13 @@ def test_infer_folder_mode_goes_on_past_a_bad_sample_and_continues_a_run(setup, 
     assert infer_main(args + ["--skip-existing"]) == 1
     assert "1 of 3 sample(s) already have their outputs: skipped" in capsys.readouterr().out
     assert (tmp_path / "out" / "a.npy").stat().st_mtime_ns == written
+    # Adding --vis on a rerun: the samples lacking a PNG are redone with --skip-existing.
+    assert infer_main(args + ["--skip-existing", "--vis", str(tmp_path / "vis")]) == 1
+    assert (tmp_path / "vis" / "a.png").is_file()
+    # Two images of one name would write one output.
+    (imgs / "a.jpg").write_bytes((d / "imgs" / "a.png").read_bytes())
+    assert infer_main(args + ["--force"]) == 2
+    assert "would both write" in capsys.readouterr().err
 
 
 def test_bad_files_are_named_and_16_bit_images_are_scaled(pipe, tmp_path):

@@ -166,6 +166,11 @@ def test_eval_run_records_images_without_gt_and_bad_input(setup, tmp_path, capsy
     assert "valid point" in st["not_evaluated"][names[1]]
     assert f"{data / 'rgb' / names[2]}.png is not a readable image" in st["not_evaluated"][names[2]]
     assert "3 not evaluated" in capsys.readouterr().out
+    # The unreadable image, fixed, is evaluated by the same command.
+    (data / "rgb" / f"{names[2]}.png").write_bytes((setup / "data" / "rgb" / f"{names[2]}.png").read_bytes())
+    assert run_main(args) == 1
+    st = json.loads((out / "summary.json").read_text())["settings"]["stored"]
+    assert st["evaluated"] == 2 and names[2] not in st["not_evaluated"]
     # The interpolation baseline lists degenerate samples as not evaluated too (< 3 points).
     assert run_main(["--data", str(data), "--method", "interpolation", "--out", str(tmp_path / "i"), "--no-progress"]) == 1
     st = json.loads((tmp_path / "i" / "summary.json").read_text())["settings"]["stored"]

@@ -22,12 +22,14 @@ def _read(root):
 def test_publish_replaces_only_its_own_entries(tmp_path):
     out = tmp_path / "out"
     _tree(out, {"vae/w.bin": "old", "notes.txt": "the user's", "mine/a.txt": "the user's too"})
+    _tree(tmp_path / ".out.old", {"backup.txt": "the user's own backup"})  # not taken for an interrupted publish
     new = staging_path(out)
     _tree(new, {"vae/w.bin": "new", "unet/w.bin": "new"})
     publish_folder(new, out)
     assert _read(out) == {"mine/a.txt": "the user's too", "notes.txt": "the user's", "unet/w.bin": "new",
                           "vae/w.bin": "new"}
     assert not new.exists() and not _backup_path(out).exists()
+    assert _read(tmp_path / ".out.old") == {"backup.txt": "the user's own backup"}
 
 
 def test_a_kill_at_any_point_of_a_publish_is_recovered(tmp_path):

@@ -276,6 +276,9 @@ def test_an_unreadable_latest_checkpoint_is_set_aside_and_the_previous_one_used(
     (tmp_path / "c" / "4").mkdir()  # an empty step folder
     caplog.set_level(logging.WARNING, logger="train")
     ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
+    with pytest.raises(TrainCheckpointError, match="does not restore into this run's training state"):
+        ckpts.restore_newest({**like, "extra": jnp.zeros(2)})  # a changed command: nothing is set aside
+    assert (tmp_path / "c" / "2").is_dir() and not (tmp_path / "c" / "2.unreadable").exists()
     step, state, data, _ = ckpts.restore_newest(like)
     assert (step, data, int(state["step"])) == (2, {"pos": 2}, 2)
     np.testing.assert_array_equal(state["w"], np.full(4, 2, np.float32))
@@ -313,6 +316,8 @@ def test_synthetic_scenes_are_complete_or_absent(tmp_path):
     (tmp_path / "half").mkdir()
     with pytest.raises(SystemExit, match="is not a complete set of synthetic scenes"):
         synthetic_scenes(cfg, tmp_path / "half")
+    (root / SYNTHETIC_DONE).unlink()  # scenes written by an earlier version: taken as complete
+    assert synthetic_scenes(cfg, root) == root and (root / SYNTHETIC_DONE).is_file()
 
 
 def test_a_resumed_run_logs_no_step_twice(tmp_path):

@@ -78,6 +78,12 @@ def synthetic_scenes(cfg: TrainConfig, root: Path) -> Path:
             raise SystemExit(f"error: {root} holds synthetic scenes written with {have}, not {want}; "
                              "set synthetic_dir= to another folder")
         return root
+    legacy = [root / "hypersim" / "train" / "filename_meta_train.csv", root / "hypersim" / "val" / "filename_meta_val.csv",
+              root / "vkitti"]
+    if all(p.exists() for p in legacy):  # written before complete.json, by this same command
+        log.info("%s: synthetic scenes of an earlier version, taken as complete", root)
+        done.write_text(json.dumps(want))
+        return root
     if root.exists():
         raise SystemExit(f"error: {root} exists but is not a complete set of synthetic scenes (no {SYNTHETIC_DONE}; "
                          "a run killed while writing them?); remove it or set synthetic_dir= to another folder")

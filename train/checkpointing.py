@@ -25,6 +25,24 @@ class TrainCheckpointError(Exception):
     """No training checkpoint in the folder can be read."""
 
 
+_DAMAGE = ("not_found", "data_loss", "not found in the checkpoint", "does not exist", "no such file", "failed to decode",
+           "error reading", "error opening", "truncated", "unexpected end", "corrupt", "expecting value",
+           "checksum")
+
+
+def _damaged(error: BaseException) -> bool:
+    """Whether a restore failed on the files (missing, truncated, undecodable), not on the tree."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        if isinstance(error, (FileNotFoundError, EOFError)) or "json" in type(error).__name__.lower():
+            return True
+        if any(k in str(error).lower() for k in _DAMAGE) and "tree structure" not in str(error).lower():
+            return True
+        error = error.__cause__ or error.__context__
+    return False
+
+
 def _no_space(error: BaseException | None) -> bool:
     """Whether ``error`` or one it was raised from is ENOSPC (Orbax wraps errors of its threads)."""
     seen = set()
@@ -80,8 +98,12 @@ class TrainCheckpoints:
         reason = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
         log.warning("training checkpoint %s is unreadable (%s): moved to %s; resuming from an older one",
                     bad, reason, aside.name)
-        if bad.exists():
+        if bad.exists() and jax.process_index() == 0:
             bad.rename(aside)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices(f"ssd_jax set aside {bad}")
         self.manager.reload()
 
     def newest_meta(self) -> tuple[int, dict] | None:
@@ -95,12 +117,20 @@ class TrainCheckpoints:
 
     def restore_newest(self, like_state: Any) -> tuple[int, Any, dict, dict] | None:
         """(step, state, data, meta) of the newest readable step; None when there is none at all.
-        Raises :class:`TrainCheckpointError` when there are steps and none reads."""
+        A step whose files are damaged is set aside; one that reads but does not fit ``like_state``
+        (the run's command changed its training state) raises :class:`TrainCheckpointError` and
+        nothing is moved. Raises it too when there are steps and none reads."""
         steps = sorted(self.manager.all_steps(), reverse=True)
         for step in steps:
             try:
                 return (step, *self.restore(step, like_state))
             except Exception as e:  # Orbax raises many types for missing or truncated files
+                if not _damaged(e):
+                    reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+                    raise TrainCheckpointError(
+                        f"training checkpoint {self.directory / str(step)} does not restore into this run's training "
+                        f"state ({type(e).__name__}: {reason}); a changed accumulation, grad_clip_fused or "
+                        "condition_mask changes it: rerun with the original command or another --workdir") from None
                 self._set_aside(step, e)
         if steps:
             raise TrainCheckpointError(f"no training checkpoint in {self.directory} can be read (steps "

@@ -15,11 +15,11 @@ from pathlib import Path
 
 def staging_path(out: Path) -> Path:
     """Where to build the new copy of ``out``: a hidden sibling (same filesystem, so renames are atomic)."""
-    return out.with_name(f".{out.name}.partial")
+    return out.with_name(f".{out.name}.ssd-jax-partial")
 
 
 def _backup_path(out: Path) -> Path:
-    return out.with_name(f".{out.name}.old")
+    return out.with_name(f".{out.name}.ssd-jax-replaced")
 
 
 def recover(out: Path) -> None:
