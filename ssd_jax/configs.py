@@ -56,6 +56,11 @@ def _parse(cls, raw: Mapping[str, Any], fixed: Mapping[str, tuple], class_name: 
                 )
         else:
             raise ConfigError(f"{what} config option {key!r} is unknown to ssd_jax")
+    return _typed(cls, kwargs, what)
+
+
+def _typed(cls, kwargs: Mapping[str, Any], what: str):
+    """``cls(**kwargs)`` after checking each value against its field's annotation."""
     types = {f.name: f.type for f in dataclasses.fields(cls)}
     for key, value in kwargs.items():
         if not _is_a(value, str(types[key])):
@@ -330,11 +335,7 @@ class SchedulerConfig:
                 raise ConfigError("scheduler rescale_betas_zero_snr=True is not implemented")
             elif key not in _SAMPLING_ONLY and key not in ("trained_betas", "rescale_betas_zero_snr"):
                 raise ConfigError(f"scheduler config option {key!r} is unknown to ssd_jax")
-        types = {f.name: f.type for f in dataclasses.fields(cls)}
-        for key, value in kwargs.items():
-            if not _is_a(value, str(types[key])):
-                raise ConfigError(f"scheduler config option {key}={value!r} is not a {types[key]}")
-        return cls(**kwargs)
+        return _typed(cls, kwargs, "scheduler")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
