@@ -19,6 +19,8 @@ import numpy as np
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
+from ssd_jax.runtime import reading
+
 WEIGHTS = "diffusion_pytorch_model"
 _VARIANT_RE = re.compile(rf"^{WEIGHTS}\.(?:safetensors\.index\.)?([A-Za-z0-9_]+)\.(?:safetensors|json)$")
 
@@ -77,13 +79,7 @@ def read_config(folder: str | Path) -> dict:
 
 def read_json_object(cfg: Path) -> dict:
     """A JSON file holding an object; anything else raises :class:`CheckpointFormatError` naming it."""
-    try:
-        raw = json.loads(cfg.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointFormatError(f"{cfg} is not valid JSON: {e}") from None
-    if not isinstance(raw, dict):
-        raise CheckpointFormatError(f"{cfg} holds a JSON {type(raw).__name__}, not an object")
-    return raw
+    return reading.read_json_object(cfg, CheckpointFormatError)
 
 
 def find_weights(folder: str | Path, variant: str | None = None) -> LazyStateDict:

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ssd_jax.runtime.reading import read_npy
+
 
 class EmbeddingError(ValueError):
     pass
@@ -29,15 +31,10 @@ def empty_prompt_embedding(pipeline_dir: str | Path) -> np.ndarray:
 def load_embedding_file(path: str | Path, dim: int) -> np.ndarray:
     """``.npy`` of shape ``[77, D]`` or ``[1, 77, D]`` -> float32 ``[77, D]``, D checked."""
     path = Path(path)
-    if not path.is_file():
-        raise EmbeddingError(f"text embedding file {path} does not exist")
-    try:
-        emb = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as e:
-        raise EmbeddingError(f"text embedding file {path} is not a .npy array ({e})") from None
-    if not isinstance(emb, np.ndarray) or not np.issubdtype(emb.dtype, np.floating):
+    emb = read_npy(path, EmbeddingError, "text embedding file")
+    if not np.issubdtype(emb.dtype, np.floating):
         raise EmbeddingError(f"text embedding file {path} must hold a float [77, {dim}] array, "
-                             f"got {getattr(emb, 'dtype', type(emb).__name__)}")
+                             f"got {emb.dtype}")
     if emb.ndim == 3 and emb.shape[0] == 1:
         emb = emb[0]
     check_embedding(emb, dim, str(path))

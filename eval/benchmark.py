@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ssd_jax.depth.metrics import mae_rmse
+from ssd_jax.runtime.reading import read_json_object
 
 from .layout import EvalSet, LayoutError
 from .methods import SSD, Interpolation
@@ -69,6 +70,8 @@ class Run:
 
 def open_run(req: EvalRequest) -> Run:
     """Read the prepared folder and decide the processing size (the protocol's unless overridden)."""
+    if req.processing_resolution is not None and req.processing_resolution < 0:
+        raise EvalError(f"--processing-resolution must be >= 0 (0 = native), got {req.processing_resolution}")
     try:
         evalset = EvalSet(req.data)
     except LayoutError as e:
@@ -95,11 +98,9 @@ def check_resumable(run: Run) -> None:
     run_file = run.request.out / "run.json"
     if run_file.is_file():
         try:
-            before = json.loads(run_file.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise EvalError(f"{run_file} is not valid JSON ({e}); use another --out") from None
-        if not isinstance(before, dict):
-            raise EvalError(f"{run_file} is not a run record (a JSON object); use another --out")
+            before = read_json_object(run_file, EvalError)
+        except EvalError as e:
+            raise EvalError(f"{e}: not a run record; use another --out") from None
         diff = {k: (before.get(k), v) for k, v in run.config.items() if before.get(k) != v}
         if diff:
             changes = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in diff.items())

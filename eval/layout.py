@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ssd_jax.runtime.reading import read_json_object, read_npy, read_rgb
+
 from .protocols import Protocol, ProtocolError
 
 
@@ -92,12 +94,7 @@ class EvalSet:
         if not meta.is_file():
             raise LayoutError(f"{self.root} is not a prepared evaluation folder (no meta.json): "
                               "run python -m eval.prepare first")
-        try:
-            self.meta = json.loads(meta.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise LayoutError(f"{meta} is not valid JSON ({e})") from None
-        if not isinstance(self.meta, dict):
-            raise LayoutError(f"{meta} holds a {type(self.meta).__name__}, not a JSON object")
+        self.meta = read_json_object(meta, LayoutError)
         try:
             self.protocol = Protocol.from_meta(self.meta)
         except ProtocolError as e:
@@ -112,11 +109,8 @@ class EvalSet:
 
     def _array(self, sub: str, name: str) -> np.ndarray:
         path = self.root / sub / f"{name}.npy"
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as e:
-            raise LayoutError(f"{path} is not a .npy array ({e})") from None
-        if not isinstance(arr, np.ndarray) or arr.ndim != 2 or not np.issubdtype(arr.dtype, np.number):
+        arr = read_npy(path, LayoutError)
+        if arr.ndim != 2 or not np.issubdtype(arr.dtype, np.number):
             raise LayoutError(f"{path} is not a [H, W] array of metres")
         return arr.astype(np.float32)
 
@@ -130,11 +124,7 @@ class EvalSet:
     def load(self, name: str) -> Sample:
         """Raises :class:`LayoutError` naming the file for an unreadable or mis-shaped sample."""
         path = self.root / "rgb" / f"{name}.png"
-        try:
-            with Image.open(path) as im:
-                rgb = np.asarray(im.convert("RGB"))
-        except (OSError, ValueError) as e:
-            raise LayoutError(f"{path} is not a readable image ({e})") from None
+        rgb = read_rgb(path, LayoutError)
         sparse, gt = (self._array(sub, name) for sub in ("sparse", "gt"))
         if sparse.shape != rgb.shape[:2] or gt.shape != self.protocol.gt_size(rgb.shape[:2]):
             raise LayoutError(f"{name}: rgb {rgb.shape[:2]}, sparse {sparse.shape}, gt {gt.shape} do not agree "

@@ -22,6 +22,8 @@ import math
 import sys
 from pathlib import Path
 
+from ssd_jax.runtime.reading import read_json_object
+
 from .results import DATASET_TITLES, STORED, sweep_curve, sweep_plot, table2
 
 PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
@@ -87,13 +89,33 @@ def reproduction_table(summaries: list[dict], paper: dict, rows: dict[str, str] 
     return "\n".join(lines) + "\n"
 
 
+class ReportError(ValueError):
+    """A folder that is not a readable ``eval.run`` output; the message names the file."""
+
+
+def _check_summary(s: dict, path: Path) -> None:
+    """The keys the report reads, with their types; a hand-edited or foreign file is named."""
+    for key, kind in (("method", str), ("dataset", str), ("settings", dict)):
+        if not isinstance(s.get(key), kind):
+            raise ReportError(f"{path} is not an eval.run summary (no {kind.__name__} {key!r})")
+    if not isinstance(s.get("protocol") or {}, dict):
+        raise ReportError(f"{path}: 'protocol' is not an object")
+    for setting, entry in s["settings"].items():
+        ok = isinstance(entry, dict) and all(isinstance(entry.get(k), (int, float)) for k in ("mae", "rmse"))
+        if not ok:
+            raise ReportError(f"{path}: settings[{setting!r}] has no numeric mae and rmse")
+
+
 def load_summaries(folders: list[Path]) -> list[dict]:
     out = []
     for f in folders:
         path = f / "summary.json"
+        if not f.is_dir():
+            raise ReportError(f"{f} does not exist" if not f.exists() else f"{f} is not a folder (an eval.run --out)")
         if not path.is_file():
-            raise SystemExit(f"error: {f} has no summary.json (not an eval.run output folder, or not run yet)")
-        s = json.loads(path.read_text())
+            raise ReportError(f"{f} has no summary.json (not an eval.run output folder, or not run yet)")
+        s = read_json_object(path, ReportError)
+        _check_summary(s, path)
         if not s.get("complete", False):
             print(f"warning: {f} is incomplete (interrupted run): its figures cover only the images done", file=sys.stderr)
         out.append(s)
@@ -151,7 +173,12 @@ def main(argv=None) -> int:
         if key not in paper["methods"]:
             ap.error(f"--paper-row: no paper row {key!r} (rows: {', '.join(paper['methods'])})")
         rows[name] = key
-    print(build_report(load_summaries(args.folders), args.out, rows))
+    try:
+        summaries = load_summaries(args.folders)
+    except ReportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(build_report(summaries, args.out, rows))
     return 0
 
 

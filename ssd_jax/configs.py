@@ -10,12 +10,13 @@ not implement raises :class:`ConfigError` naming it. Nothing is silently ignored
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .runtime.reading import read_json_object
 
 # Keys diffusers writes that do not change the computation.
 _METADATA_KEYS = frozenset({"_class_name", "_diffusers_version", "_name_or_path", "_use_default_values"})
@@ -278,10 +279,7 @@ def load_config(path: str | Path) -> VAEConfig | UNetConfig:
         path = path / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"no diffusers config at {path}")
-    try:
-        raw = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{path} is not valid JSON: {e}") from None
+    raw = read_json_object(path, ConfigError)
     try:
         return config_from_dict(raw)
     except ConfigError as e:

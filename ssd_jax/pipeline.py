@@ -23,6 +23,7 @@ from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint
 from .configs import SSDConfig
 from .model import METHODS, SSDModel
 from .runtime.memory import free_bytes, needed_bytes
+from .runtime.reading import pil_to_rgb, read_npy, read_rgb
 from .sizes import format_size
 
 log = logging.getLogger(__name__)
@@ -46,6 +47,12 @@ def processing_size(h: int, w: int, resolution: int) -> tuple[int, int]:
     return max(1, math.floor(h * resolution / long)), max(1, math.floor(w * resolution / long))
 
 
+def _check_resolution(resolution: int) -> int:
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 0:
+        raise InputError(f"processing resolution must be an integer >= 0 (0 = native), got {resolution!r}")
+    return int(resolution)
+
+
 def padded(n: int, multiple: int = LATENT_FACTOR) -> int:
     return -(-n // multiple) * multiple
 
@@ -54,18 +61,9 @@ def prepare_image(image: Any) -> np.ndarray:
     """uint8 ``[H, W]``, ``[H, W, 3]`` or ``[H, W, 4]`` (or float in [0, 1], a PIL image or a path)
     -> float32 ``[H, W, 3]`` in [-1, 1]. Grayscale is repeated, alpha dropped."""
     if isinstance(image, (str, Path)):
-        from PIL import Image
-
-        path = Path(image)
-        if not path.is_file():
-            raise InputError(f"image file {path} does not exist")
-        try:
-            image = Image.open(path)
-            image.load()
-        except (OSError, ValueError) as e:  # PIL.UnidentifiedImageError is an OSError; so is truncation
-            raise InputError(f"image file {path} is not a readable image ({e})") from None
-    if hasattr(image, "convert") and hasattr(image, "mode"):  # PIL
-        image = _pil_to_uint8_rgb(image)
+        image = read_rgb(image, InputError, "image file")
+    elif hasattr(image, "convert") and hasattr(image, "mode"):  # PIL
+        image = pil_to_rgb(image)
     arr = np.asarray(image)
     if arr.ndim == 2:
         arr = np.repeat(arr[..., None], 3, axis=-1)
@@ -86,31 +84,13 @@ def prepare_image(image: Any) -> np.ndarray:
     raise InputError(f"image dtype {arr.dtype} not supported (uint8, or float in [0, 1])")
 
 
-def _pil_to_uint8_rgb(image) -> np.ndarray:
-    """A PIL image -> ``[H, W, 3]`` uint8. 16-bit greyscale (PNG mode ``I;16``/``I``) is scaled
-    to 8 bit (/257), not clipped, as ``convert("RGB")`` would."""
-    if image.mode.startswith("I;16") or image.mode == "I":
-        arr = np.asarray(image).astype(np.float64)
-        arr = np.clip(np.round(np.clip(arr, 0, 65535) / 257.0), 0, 255).astype(np.uint8)
-        return np.repeat(arr[..., None], 3, axis=-1)
-    return np.asarray(image.convert("RGB"))
-
-
 def prepare_sparse(sparse: Any, hw: tuple[int, int], min_points: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """``[H, W]`` metres, 0 = missing -> (float32 depth with invalid set to 0, valid bool).
 
     NaN, inf and negative values are treated as missing, with a warning giving their count.
     """
     if isinstance(sparse, (str, Path)):
-        path = Path(sparse)
-        if not path.is_file():
-            raise InputError(f"sparse depth file {path} does not exist")
-        try:
-            sparse = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as e:
-            raise InputError(f"sparse depth file {path} is not a .npy array ({e})") from None
-        if not isinstance(sparse, np.ndarray):  # an .npz archive
-            raise InputError(f"sparse depth file {path} is an .npz archive, not one .npy array")
+        sparse = read_npy(sparse, InputError, "sparse depth file")
     arr = np.asarray(sparse)
     if arr.ndim == 3 and arr.shape[-1] == 1:
         arr = arr[..., 0]
@@ -182,6 +162,7 @@ class Pipeline:
                  conv_algorithm: str | None = None):
         if method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+        _check_resolution(processing_resolution)
         self.model = SSDModel(config, dtype, conv_algorithm=conv_algorithm)
         self.params = jax.device_put(jax.tree_util.tree_map(jnp.asarray, dict(params)))
         self.processing_resolution = processing_resolution
@@ -231,7 +212,7 @@ class Pipeline:
             if min(size) < 1:
                 raise InputError(f"processing size must be positive, got {format_size(size)}")
         else:
-            res = self.processing_resolution if processing_resolution is None else processing_resolution
+            res = self.processing_resolution if processing_resolution is None else _check_resolution(processing_resolution)
             size = processing_size(h, w, res)
         psize = (padded(size[0]), padded(size[1]))
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)

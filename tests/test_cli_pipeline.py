@@ -235,6 +235,24 @@ def test_bad_inputs_named(pipe):
         pipe(np.full((20, 30, 3), 3.0, np.float32), _sparse(20, 30))
 
 
+def test_a_negative_resolution_and_a_non_finite_prediction_are_errors(setup, pipe, tmp_path, capsys, monkeypatch):
+    d = setup
+    with pytest.raises(InputError, match="processing resolution must be an integer >= 0"):
+        pipe(np.zeros((20, 30, 3), np.uint8), _sparse(20, 30), processing_resolution=-32)
+    with pytest.raises(InputError, match="processing resolution must be an integer >= 0"):
+        Pipeline(pipe.params, pipe.model.config, processing_resolution=-1)
+    base = ["--checkpoint", str(d / "ckpt"), "--image", str(d / "imgs" / "a.png"), "--sparse", str(d / "sparse" / "a.npy"),
+            "--out", str(tmp_path / "a.npy")]
+    assert infer_main([*base, "--processing-resolution", "-32"]) == 2
+    assert "--processing-resolution must be >= 0 (0 = native), got -32" in capsys.readouterr().err
+    # A NaN in the prediction (e.g. a diverged fine-tune): named, nothing written, exit 1.
+    real = Pipeline.__call__
+    monkeypatch.setattr(Pipeline, "__call__", lambda self, *a, **k: np.where(np.eye(30, 45) > 0, np.nan, real(self, *a, **k)))
+    assert infer_main([*base, "--processing-resolution", "32"]) == 1
+    err = capsys.readouterr().err
+    assert "a.png: the prediction has 30 non-finite pixel(s); nothing written" in err and not (tmp_path / "a.npy").exists()
+
+
 def test_nan_inf_negative_are_missing_with_a_warning(pipe, caplog):
     sp = _sparse(20, 30)
     clean = pipe(np.zeros((20, 30, 3), np.uint8), sp)

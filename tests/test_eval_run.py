@@ -191,6 +191,55 @@ def test_eval_run_records_images_without_gt_and_bad_input(setup, tmp_path, capsy
     assert "convert it first" in capsys.readouterr().err and not (fresh / "run.json").exists()
 
 
+def test_eval_run_names_corrupt_arrays_a_non_finite_prediction_and_bad_options(setup, tmp_path, capsys, monkeypatch):
+    """A corrupt gt/ or sparse/ file and a NaN prediction are one sample's named error; the rest is scored."""
+    import shutil
+
+    import eval.methods
+
+    data = tmp_path / "data"
+    shutil.copytree(setup / "data", data)
+    names = sorted(p.stem for p in (data / "gt").glob("*.npy"))
+    (data / "gt" / f"{names[0]}.npy").write_text("not an array")
+    (data / "sparse" / f"{names[1]}.npy").write_bytes((data / "sparse" / f"{names[1]}.npy").read_bytes()[:100])
+    np.save(data / "gt" / f"{names[2]}.npy", np.ones((48, 64, 3), np.float32))  # an image, not [H, W] metres
+    plain = eval.methods.Interpolation.__call__
+
+    def nan_for_the_last(self, rgb, sparse):
+        out = plain(self, rgb, sparse)
+        return np.full_like(out, np.nan) if np.array_equal(sparse, np.load(data / "sparse" / f"{names[3]}.npy")) else out
+
+    monkeypatch.setattr(eval.methods.Interpolation, "__call__", nan_for_the_last)
+    out = tmp_path / "out"
+    assert run_main(["--data", str(data), "--method", "interpolation", "--out", str(out), "--no-progress"]) == 1
+    st = json.loads((out / "summary.json").read_text())["settings"]["stored"]
+    assert st["images"] == 4 and st["evaluated"] == 0
+    assert f"{data / 'gt' / names[0]}.npy is not a .npy array" in st["not_evaluated"][names[0]]
+    assert f"{data / 'sparse' / names[1]}.npy is not a .npy array" in st["not_evaluated"][names[1]]
+    assert f"{data / 'gt' / names[2]}.npy is not a [H, W] array of metres" in st["not_evaluated"][names[2]]
+    assert st["not_evaluated"][names[3]] == "non-finite prediction on valid GT pixels"
+    assert math.isnan(st["mae"])
+    capsys.readouterr()
+    # A negative processing resolution is refused before anything is read or written.
+    bad = tmp_path / "neg"
+    assert run_main(["--data", str(data), "--checkpoint", str(setup / "ckpt"), "--out", str(bad),
+                     "--processing-resolution", "-64"]) == 2
+    assert "--processing-resolution must be >= 0" in capsys.readouterr().err and not bad.exists()
+    # eval.report on a folder whose summary.json is garbage, a list, or foreign JSON: one named line, exit 2.
+    for content, message in ((b"\x00\xff", "is not valid JSON"), (b"[1, 2]", "holds a JSON list, not an object"),
+                             (b'{"method": "x"}', "is not an eval.run summary (no str 'dataset')"),
+                             (b'{"method": "x", "dataset": "d", "settings": {"stored": {"mae": "1"}}}',
+                              "settings['stored'] has no numeric mae and rmse")):
+        (out / "summary.json").write_bytes(content)
+        assert report_main([str(out), "--out", str(tmp_path / "report")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {out / 'summary.json'}") and message in err and "Traceback" not in err
+    assert report_main([str(tmp_path / "nowhere"), "--out", str(tmp_path / "report")]) == 2
+    assert f"{tmp_path / 'nowhere'} does not exist" in capsys.readouterr().err and not (tmp_path / "report").exists()
+    assert report_main([str(data), "--out", str(tmp_path / "report")]) == 2
+    assert f"{data} has no summary.json" in capsys.readouterr().err
+
+
 def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_decoder(setup, tmp_path, capsys):
     """Marigold-E2E + LS (the plain decoder, no condition) is what SSD computes while D_C equals D."""
     d = setup

@@ -7,8 +7,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 # Inside ssd_jax, a module may import only from its own part or from parts of a lower rank.
-RANK = {"configs": 0, "sizes": 0, "ops": 0, "depth": 0, "runtime": 0, "synthetic": 0, "models": 1, "params": 2,
-        "checkpoint": 3, "model": 3, "pipeline": 4, "training": 4, "infer": 5}
+RANK = {"runtime": 0, "configs": 1, "sizes": 1, "ops": 1, "depth": 1, "synthetic": 1, "models": 2, "params": 3,
+        "checkpoint": 4, "model": 4, "pipeline": 5, "training": 5, "infer": 6}
 
 
 def imports(path: Path) -> set[str]:
