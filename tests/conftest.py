@@ -32,3 +32,28 @@ def _compile_cache(tmp_path_factory):
     """CLIs run by the tests share one persistent compilation cache, private to this session."""
     os.environ["SSD_JAX_COMPILE_CACHE"] = str(tmp_path_factory.mktemp("xla_cache"))
     yield
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """``small_disk(kib) -> folder``: a real filesystem of that size (a tmpfs), unmounted after the
+    test. Needs root and mount(8), as on this project's CI machines; elsewhere the test is skipped
+    (the ENOSPC injection test still covers the code path)."""
+    import shutil
+    import subprocess
+
+    mounted = []
+
+    def make(kib: int) -> Path:
+        folder = tmp_path / f"disk{len(mounted)}"
+        folder.mkdir()
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={kib}k", "tmpfs", str(folder)],
+                           capture_output=True, text=True) if shutil.which("mount") else None
+        if r is None or r.returncode:
+            pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.strip() if r else 'no mount(8)'})")
+        mounted.append(folder)
+        return folder
+
+    yield make
+    for folder in mounted:
+        subprocess.run(["umount", "-l", str(folder)], check=False)

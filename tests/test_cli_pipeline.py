@@ -253,6 +253,20 @@ def test_a_negative_resolution_and_a_non_finite_prediction_are_errors(setup, pip
     assert "a.png: the prediction has 30 non-finite pixel(s); nothing written" in err and not (tmp_path / "a.npy").exists()
 
 
+def test_a_full_disk_is_one_samples_named_error_and_leaves_no_partial_file(setup, small_disk, capsys):
+    d = setup
+    disk = small_disk(64)
+    (disk / "filler").write_bytes(b"x" * 65536)
+    out = disk / "out"
+    assert infer_main(["--checkpoint", str(d / "ckpt"), "--image", str(d / "imgs"), "--sparse", str(d / "sparse"),
+                       "--out", str(out), "--processing-resolution", "32"]) == 1
+    err = capsys.readouterr().err
+    for name in ("a", "b"):
+        assert f"error: {d / 'imgs' / name}.png: could not write its output ([Errno 28] No space left on device" in err
+    assert "2 of 2 sample(s) failed" in err and "Traceback" not in err
+    assert list(out.iterdir()) == []
+
+
 def test_nan_inf_negative_are_missing_with_a_warning(pipe, caplog):
     sp = _sparse(20, 30)
     clean = pipe(np.zeros((20, 30, 3), np.uint8), sp)

@@ -366,3 +366,37 @@ def test_a_full_disk_is_named_and_the_older_checkpoint_stays(tmp_path, monkeypat
     monkeypatch.undo()
     assert ckpts.restore_newest(state)[0] == 1
     ckpts.close()
+
+
+def test_a_real_full_disk_keeps_the_older_checkpoint_and_the_run_goes_on_once_space_is_freed(small_disk, caplog):
+    """On a 1.2 MB filesystem: step 1 fits, step 2 does not (the arrays are incompressible)."""
+    import logging
+
+    import jax.numpy as jnp
+
+    from train.checkpointing import TrainCheckpointError, TrainCheckpoints
+
+    disk = small_disk(1200)
+    filler = disk / "filler"
+    filler.write_bytes(np.random.default_rng(1).bytes(400_000))
+    state = {"w": jnp.asarray(np.random.default_rng(0).normal(size=120_000), jnp.float32),
+             "step": jnp.asarray(1, jnp.int32)}
+    ckpts = TrainCheckpoints(disk / "c", keep=5)
+    ckpts.save(1, state, {"pos": 1}, {"config": {}})
+    two = {**state, "w": state["w"] + 1, "step": jnp.asarray(2, jnp.int32)}
+    with caplog.at_level(logging.INFO):
+        with pytest.raises(TrainCheckpointError, match=rf"^no space left on device while saving step 2 \(in {disk / 'c'}\)$"):
+            ckpts.save(2, two, {"pos": 2}, {"config": {}})
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR], "Orbax's tracebacks were shown"
+    ckpts.close()
+    step, restored, data, _ = TrainCheckpoints(disk / "c", keep=5).restore_newest(state)
+    assert step == 1 and data == {"pos": 1}
+    np.testing.assert_array_equal(np.asarray(restored["w"]), np.asarray(state["w"]))
+    # The user frees space and reruns: step 2 is saved over the half-written attempt.
+    filler.unlink()
+    ckpts = TrainCheckpoints(disk / "c", keep=5)
+    ckpts.save(2, two, {"pos": 2}, {"config": {}})
+    step, restored, data, _ = ckpts.restore_newest(state)
+    assert step == 2 and data == {"pos": 2}
+    np.testing.assert_array_equal(np.asarray(restored["w"]), np.asarray(two["w"]))
+    ckpts.close()

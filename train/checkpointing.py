@@ -56,6 +56,15 @@ def _no_space(error: BaseException | None) -> bool:
     return False
 
 
+class _HideNoSpace(logging.Filter):
+    """Orbax logs a full disk from its save threads as ERRORs with tracebacks; the save raises one
+    named line for it instead. Other errors are logged as Orbax logs them."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        error = record.exc_info[1] if record.exc_info else None
+        return not (_no_space(error) or "No space left on device" in record.getMessage())
+
+
 class TrainCheckpoints:
     def __init__(self, directory: str | Path, keep: int):
         self.directory = Path(directory).resolve()
@@ -68,6 +77,8 @@ class TrainCheckpoints:
     def save(self, step: int, state: Any, data_state: dict, meta: dict) -> None:
         """Raises :class:`TrainCheckpointError` on a full disk (the older checkpoints stay whole:
         a step is written to a temporary folder first)."""
+        quiet, absl_log = _HideNoSpace(), logging.getLogger("absl")
+        absl_log.addFilter(quiet)
         try:
             self.manager.save(step, args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_state),
@@ -77,6 +88,8 @@ class TrainCheckpoints:
             if _no_space(e):
                 raise TrainCheckpointError(f"no space left on device while saving step {step} (in {self.directory})") from None
             raise
+        finally:
+            absl_log.removeFilter(quiet)
 
     def meta(self, step: int) -> dict:
         """The run config and the rest of a step's ``meta``, without its arrays."""
