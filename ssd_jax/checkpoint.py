@@ -23,6 +23,7 @@ import numpy as np
 from .configs import ConfigError, SSDConfig
 from .models.conditional_decoder import has_condition_mask
 from .params import GROUPS, inference_param_shapes, missing_groups
+from .runtime import hosts
 from .runtime.folders import publish_folder, recover, staging_path
 
 FORMAT, VERSION = "ssd-jax", 2
@@ -49,15 +50,15 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     missing = missing_groups(params)
     if missing:
         raise CheckpointError(f"params lack the group(s) {missing}")
-    primary = jax.process_index() == 0  # on several hosts, one renames and deletes
+    primary = hosts.is_primary()  # on several hosts, one renames and deletes
     if primary:
         recover(path)
-    _sync(f"recover {path}")
+        if staging_path(path).exists():  # a killed save's; removed before any process writes there
+            shutil.rmtree(staging_path(path))
+    hosts.barrier(f"recover {path}")
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
     target = staging_path(path) if path.exists() else path  # the old copy stays whole until the new one is
-    if primary and target != path and target.exists():  # a killed save's
-        shutil.rmtree(target)
     tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in GROUPS})
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"the conditional decoder's params do not match condition_mask={config.condition_mask}")
@@ -66,15 +67,8 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
         ckpt.save(target, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
     if target != path and primary:
         publish_folder(target, path)  # replaces only what the save wrote; a user's other files stay
-    _sync(f"publish {path}")
+    hosts.barrier(f"publish {path}")
     return path
-
-
-def _sync(what: str) -> None:
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(f"ssd_jax {what}")
 
 
 def read_meta(path: str | Path) -> dict:

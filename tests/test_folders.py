@@ -70,3 +70,29 @@ def test_checkpoint_and_export_with_force_keep_the_users_files(tmp_path):
     assert "stale" not in json.loads((folder / "vae" / "config.json").read_text())
     np.testing.assert_array_equal(np.load(folder / "text_embedding.npy"), params["text_embedding"])
     assert not list(tmp_path.glob(".*"))
+
+
+def test_on_several_hosts_only_the_first_replaces_a_checkpoint(tmp_path, monkeypatch):
+    """Two hosts saving one checkpoint into a shared folder, played in turn: process 1 writes its
+    part into the staging copy and waits at the barriers; only process 0 moves the copy into place."""
+    from convert.make_random import make_random_pipeline
+    from convert.pipeline_folder import import_pipeline
+    from ssd_jax.checkpoint import load_checkpoint, save_checkpoint
+    from ssd_jax.runtime import hosts
+
+    make_random_pipeline(tmp_path / "src", tiny=True, text_encoder=False, seed=3)
+    ckpt = tmp_path / "ckpt"
+    import_pipeline(tmp_path / "src", ckpt, tmp_path / "src" / "text_embedding.npy")
+    old, config = load_checkpoint(ckpt)
+    new = {**old, "text_embedding": old["text_embedding"] + 1}
+    barriers = []
+    monkeypatch.setattr(hosts, "barrier", barriers.append)
+    monkeypatch.setattr(hosts, "is_primary", lambda: False)
+    save_checkpoint(ckpt, new, config, overwrite=True)
+    assert barriers == [f"recover {ckpt}", f"publish {ckpt}"]
+    np.testing.assert_array_equal(load_checkpoint(ckpt)[0]["text_embedding"], old["text_embedding"])  # untouched
+    assert staging_path(ckpt).is_dir()  # its part, for process 0 to publish
+    monkeypatch.setattr(hosts, "is_primary", lambda: True)
+    save_checkpoint(ckpt, new, config, overwrite=True)
+    np.testing.assert_array_equal(load_checkpoint(ckpt)[0]["text_embedding"], new["text_embedding"])
+    assert not staging_path(ckpt).exists() and not _backup_path(ckpt).exists()

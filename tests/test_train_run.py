@@ -400,3 +400,33 @@ def test_a_real_full_disk_keeps_the_older_checkpoint_and_the_run_goes_on_once_sp
     assert step == 2 and data == {"pos": 2}
     np.testing.assert_array_equal(np.asarray(restored["w"]), np.asarray(two["w"]))
     ckpts.close()
+
+
+def test_on_several_hosts_only_the_first_sets_a_damaged_checkpoint_aside(tmp_path, monkeypatch):
+    """Two hosts on one shared folder, simulated in turn: each skips the damaged step and meets the
+    others at a barrier; only process 0 renames it (two renames of one folder would race)."""
+    import jax.numpy as jnp
+
+    from ssd_jax.runtime import hosts
+    from train.checkpointing import TrainCheckpoints
+
+    like = {"w": jnp.zeros(4, jnp.float32)}
+    ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
+    for step in (1, 2):
+        ckpts.save(step, {"w": jnp.full(4, step, jnp.float32)}, {"pos": step}, {"config": {}})
+    ckpts.close()
+    for f in (tmp_path / "c" / "2" / "state").rglob("*"):
+        if f.is_file() and f.stat().st_size > 0 and "metadata" not in f.name:
+            f.write_bytes(f.read_bytes()[:3])
+    barriers = []
+    monkeypatch.setattr(hosts, "barrier", barriers.append)
+    for process in (1, 0):
+        monkeypatch.setattr(hosts, "is_primary", lambda p=process: p == 0)
+        ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
+        step, state, _, _ = ckpts.restore_newest(like)
+        ckpts.close()
+        assert step == 1 and np.all(np.asarray(state["w"]) == 1)
+        assert f"set aside {tmp_path / 'c' / '2'}" in barriers
+        assert (tmp_path / "c" / "2").is_dir() == (process == 1)  # process 1 left it for process 0
+        barriers.clear()
+    assert (tmp_path / "c" / "2.unreadable").is_dir()

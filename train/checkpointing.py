@@ -18,6 +18,8 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from ssd_jax.runtime import hosts
+
 log = logging.getLogger("train")
 
 
@@ -111,12 +113,9 @@ class TrainCheckpoints:
         reason = str(error).strip().splitlines()[0][:200] if str(error).strip() else type(error).__name__
         log.warning("training checkpoint %s is unreadable (%s): moved to %s; resuming from an older one",
                     bad, reason, aside.name)
-        if bad.exists() and jax.process_index() == 0:
+        if bad.exists() and hosts.is_primary():
             bad.rename(aside)
-        if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-
-            multihost_utils.sync_global_devices(f"ssd_jax set aside {bad}")
+        hosts.barrier(f"set aside {bad}")
         self.manager.reload()
 
     def newest_meta(self) -> tuple[int, dict] | None:
