@@ -430,3 +430,33 @@ def test_on_several_hosts_only_the_first_sets_a_damaged_checkpoint_aside(tmp_pat
         assert (tmp_path / "c" / "2").is_dir() == (process == 1)  # process 1 left it for process 0
         barriers.clear()
     assert (tmp_path / "c" / "2.unreadable").is_dir()
+
+
+def test_a_workdir_holding_a_users_files_needs_force(tmp_path, capsys):
+    from train.loop import MARK, claim_workdir
+    from train.run import main
+
+    users = tmp_path / "users"
+    users.mkdir()
+    (users / "summary.json").write_text("the user's")
+    (users / "notes.txt").write_text("the user's")
+    assert main(["--workdir", str(users), *SMALL]) == 2
+    err = capsys.readouterr().err
+    assert f"error: --workdir {users} holds files train.run did not write (notes.txt); use another folder, or pass --force" in err
+    assert sorted(p.name for p in users.iterdir()) == ["notes.txt", "summary.json"]  # nothing written
+    (tmp_path / "file").write_text("x")
+    assert main(["--workdir", str(tmp_path / "file"), *SMALL]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    claim_workdir(users, force=True)  # --force: marked as a run's, the user's files stay
+    assert (users / MARK).is_file() and (users / "notes.txt").read_text() == "the user's"
+    claim_workdir(users)  # from then on it is a run's workdir
+    for fresh in (tmp_path / "new", tmp_path / "empty"):
+        if fresh.name == "empty":
+            fresh.mkdir()
+        claim_workdir(fresh)
+        assert sorted(p.name for p in fresh.iterdir()) == [MARK]
+    legacy = tmp_path / "legacy"  # a run's workdir from before the mark
+    (legacy / "checkpoints").mkdir(parents=True)
+    (legacy / "config.json").write_text("{}")
+    claim_workdir(legacy)
+    assert (legacy / MARK).is_file()

@@ -27,6 +27,7 @@ from ssd_jax.checkpoint import save_checkpoint
 from ssd_jax.configs import SSDConfig
 from ssd_jax.model import SSDModel
 from ssd_jax.params import split_params
+from ssd_jax.runtime import hosts
 from ssd_jax.training.optim import current_lrs, make_optimizer
 from ssd_jax.training.step import make_train_step
 
@@ -257,12 +258,42 @@ def export(s: Session) -> Path:
     return path
 
 
-def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False) -> dict:
+# What a run writes in its workdir (and the hidden staging copy of ``export/``), and its mark.
+OUTPUTS = ("config.json", "checkpoints", "synthetic", "metrics.jsonl", "tb", "init_eval.json", "init_examples.npz",
+           "predictions.png", "export", "summary.json")
+MARK = ".ssd-jax-train-run"
+
+
+class WorkdirError(ValueError):
+    """A ``--workdir`` that train.run may not write into; the message names it."""
+
+
+def claim_workdir(workdir: Path, force: bool = False) -> None:
+    """Make ``workdir`` this run's: new or empty, already a train.run workdir (its mark, or
+    ``config.json`` and ``checkpoints/`` from before the mark), or ``force``. Otherwise it holds
+    a user's files and :class:`WorkdirError` says so; nothing is written."""
+    if workdir.exists() and not workdir.is_dir():
+        raise WorkdirError(f"--workdir {workdir} is a file, not a folder")
+    entries = sorted(p.name for p in workdir.iterdir()) if workdir.is_dir() else []
+    ours = MARK in entries or {"config.json", "checkpoints"} <= set(entries)
+    if entries and not ours and not force:
+        foreign = [e for e in entries if e not in OUTPUTS] or entries
+        raise WorkdirError(
+            f"--workdir {workdir} holds files train.run did not write ({', '.join(foreign[:3])}"
+            f"{', ...' if len(foreign) > 3 else ''}); use another folder, or pass --force to write there "
+            f"(train.run writes only {', '.join(OUTPUTS)}; other files stay)")
+    workdir.mkdir(parents=True, exist_ok=True)
+    if hosts.is_primary() and MARK not in entries:
+        (workdir / MARK).write_text("a train.run workdir: rerun the same command to resume\n")
+    hosts.barrier(f"claim {workdir}")
+
+
+def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False, force: bool = False) -> dict:
     """All phases; returns (and writes to ``summary.json``) the run's summary. A finished run
     (its last step, ``summary.json`` and ``export/`` there) is not evaluated or exported again
-    unless ``redo_final``."""
+    unless ``redo_final``. ``force``: write into a workdir that holds a user's files."""
     workdir = workdir.resolve()
-    workdir.mkdir(parents=True, exist_ok=True)
+    claim_workdir(workdir, force)
     s = setup(cfg, workdir)
     start = restore(s)
     done = workdir / "summary.json"

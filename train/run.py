@@ -24,7 +24,7 @@ from ssd_jax.runtime.cli_logging import setup_logging
 
 from .checkpointing import TrainCheckpointError
 from .config import PRESETS, apply_overrides
-from .loop import Stopped, run
+from .loop import Stopped, WorkdirError, run
 
 
 def print_summary(s: dict) -> None:
@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. steps=100 micro_batch=4")
     p.add_argument("--redo-final", action="store_true",
                    help="a finished run: evaluate and export it again (otherwise it only prints its summary)")
+    p.add_argument("--force", action="store_true",
+                   help="write into a --workdir that holds files train.run did not write (its outputs there are "
+                        "replaced; other files stay)")
     p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return p
 
@@ -73,11 +76,11 @@ def main(argv=None) -> int:
         p.error(str(e))
     workdir = args.workdir or Path("runs") / cfg.name
     try:
-        summary = run(cfg, workdir, args.redo_final)
+        summary = run(cfg, workdir, args.redo_final, args.force)
     except Stopped as e:
         print(str(e), flush=True)
         return 128 + e.signum
-    except (TrainCheckpointError, CheckpointError) as e:
+    except (TrainCheckpointError, CheckpointError, WorkdirError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print_summary(summary)
