@@ -292,11 +292,11 @@ def load_config(path: str | Path) -> VAEConfig | UNetConfig:
 # steps, ``v_prediction``; the single step runs at t = 999 from x_T = 0).
 
 PREDICTION_TYPES = ("v_prediction", "epsilon", "sample")
-# Keys that only matter for multi-step sampling, not for x0 at one fixed timestep.
+TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
+# Keys of other schedulers (or of thresholding, which is refused), read and not used.
 _SAMPLING_ONLY = frozenset({
-    "_class_name", "_diffusers_version", "_use_default_values", "clip_sample", "clip_sample_range", "set_alpha_to_one",
-    "steps_offset",
-    "timestep_spacing", "thresholding", "dynamic_thresholding_ratio", "sample_max_value", "skip_prk_steps",
+    "_class_name", "_diffusers_version", "_use_default_values",
+    "dynamic_thresholding_ratio", "sample_max_value", "skip_prk_steps",
     "interpolation_type", "use_karras_sigmas", "timestep_type", "variance_type", "final_sigmas_type",
     "algorithm_type", "solver_order", "solver_type", "lower_order_final", "euler_at_final",
     "use_exponential_sigmas", "use_beta_sigmas", "use_lu_lambdas", "lambda_min_clipped", "sigma_min",
@@ -311,8 +311,19 @@ class SchedulerConfig:
     beta_end: float = 0.012
     beta_schedule: str = "scaled_linear"
     prediction_type: str = "v_prediction"
+    # DDIM sampling (Marigold's multi-step baselines); the single step at t = 999 uses none of them.
+    # Defaults: diffusers' DDIMScheduler's, for a config that does not set them.
+    timestep_spacing: str = "leading"
+    steps_offset: int = 0
+    set_alpha_to_one: bool = True
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    thresholding: bool = False
 
     def __post_init__(self):
+        if self.timestep_spacing not in TIMESTEP_SPACINGS:
+            raise ConfigError(f"scheduler timestep_spacing={self.timestep_spacing!r} is not supported "
+                              f"(supported: {', '.join(TIMESTEP_SPACINGS)})")
         if self.beta_schedule not in ("scaled_linear", "linear"):
             raise ConfigError(f"scheduler beta_schedule={self.beta_schedule!r} is not implemented "
                               "(supported: 'scaled_linear', 'linear')")
