@@ -114,6 +114,8 @@ def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = F
     in the torch reference format, text_embedding.npy)."""
     out = Path(out).resolve()  # a symlinked folder: its target is replaced, not the link
     recover(out)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is a file, not a folder: the export writes a folder")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it (only what the export "
                               "writes is replaced: vae/, unet/, scheduler/, conditional_decoder/, text_embedding.npy, "

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ssd_jax.runtime.reading import read_rgb as read_rgb_file
 from ssd_jax.synthetic import render_scene
 
 from .layout import Sample
@@ -58,7 +59,7 @@ def read_png_depth(path: Path, scale: float) -> np.ndarray:
 
 def read_rgb(path: Path) -> np.ndarray:
     _need(path, "image")
-    return np.asarray(Image.open(path).convert("RGB"))
+    return read_rgb_file(path, RawDataError)  # 16-bit greyscale scaled to 8 bit, not clipped
 
 
 def _hw_first(x: np.ndarray, channels: int | None) -> np.ndarray:
@@ -182,7 +183,7 @@ def scannet(src: Path, split: Path | None = None, num_points: int = 500) -> Iter
     uint16 mm at 640x480; frames named ``343`` or ``0343`` alike."""
     for scene, frame in _scannet_frames(src, split):
         base = src / scene
-        rgb_img = Image.open(_frame_file(base / "color", frame, (".jpg", ".png"), "ScanNet colour frame")).convert("RGB")
+        rgb_img = Image.fromarray(read_rgb(_frame_file(base / "color", frame, (".jpg", ".png"), "ScanNet colour frame")))
         if rgb_img.size != SCANNET_SIZE:
             rgb_img = rgb_img.resize(SCANNET_SIZE, Image.LANCZOS)
         depth_file = _frame_file(base / "depth", frame, (".png",), "ScanNet depth frame")

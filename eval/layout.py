@@ -130,4 +130,10 @@ class EvalSet:
             raise LayoutError(f"{name}: rgb {rgb.shape[:2]}, sparse {sparse.shape}, gt {gt.shape} do not agree "
                               f"(the {self.protocol.name} protocol scores at {self.protocol.gt_size(rgb.shape[:2])})")
         k = self.root / "intrinsics" / f"{name}.txt"
-        return Sample(name, rgb, sparse, gt, np.loadtxt(k) if k.is_file() else None)
+        intrinsics = None
+        if k.is_file():
+            try:
+                intrinsics = np.loadtxt(k).reshape(3, 3)
+            except ValueError as e:  # not numbers, or not 9 of them
+                raise LayoutError(f"{k} is not a 3x3 camera matrix ({e})") from None
+        return Sample(name, rgb, sparse, gt, intrinsics)

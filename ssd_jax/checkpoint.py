@@ -60,6 +60,9 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
     target = staging_path(path) if path.exists() else path  # the old copy stays whole until the new one is
     tree = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), {g: params[g] for g in GROUPS})
+    bad = [jax.tree_util.keystr(k) for k, a in jax.tree_util.tree_leaves_with_path(tree) if not np.all(np.isfinite(a))]
+    if bad:  # e.g. a diverged fine-tune: refused before anything is written
+        raise CheckpointError(f"{len(bad)} param array(s) hold NaN or inf, e.g. {bad[0]}: nothing written to {path}")
     if has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"the conditional decoder's params do not match condition_mask={config.condition_mask}")
     meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict(), "decoder_is_vae": bool(decoder_is_vae)}

@@ -385,7 +385,9 @@ class SSDConfig:
                               f"depth latent) = {2 * self.vae.latent_channels} channels")
         if self.unet.out_channels != self.vae.latent_channels:
             raise ConfigError(f"UNet out_channels={self.unet.out_channels} != VAE latent_channels={self.vae.latent_channels}")
-        self.scheduler.alpha_bar(self.timestep)  # range check
+        if not 0 <= self.timestep < self.scheduler.num_train_timesteps:
+            raise ConfigError(f"the single step's timestep {self.timestep} is outside the scheduler's "
+                              f"[0, {self.scheduler.num_train_timesteps}) (num_train_timesteps)")
 
     def to_dict(self) -> dict[str, Any]:
         return {"vae": self.vae.to_diffusers(), "unet": self.unet.to_diffusers(),

@@ -165,19 +165,19 @@ def main(argv=None) -> int:
     except CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    failures = 0
+    failed: list[str] = []
     for image, sparse, out, vis in todo:
         t0 = time.perf_counter()
         try:
             depth = pipe(image, sparse)
         except InputError as e:
             print(f"error: {image}: {e}", file=sys.stderr)
-            failures += 1
+            failed.append(image.name)
             continue
         if not np.all(np.isfinite(depth)):
             print(f"error: {image}: the prediction has {int((~np.isfinite(depth)).sum())} non-finite pixel(s); "
                   "nothing written", file=sys.stderr)
-            failures += 1
+            failed.append(image.name)
             continue
         try:
             _save_atomic(out, lambda f: _write_npy(f, depth))
@@ -185,13 +185,14 @@ def main(argv=None) -> int:
                 _save_atomic(vis, lambda f: save_depth_png(f, depth))
         except OSError as e:
             print(f"error: {image}: could not write its output ({e})", file=sys.stderr)
-            failures += 1
+            failed.append(image.name)
             continue
         print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "
               f"-> {out} ({time.perf_counter() - t0:.2f} s)")
-    if failures:
-        print(f"{failures} of {len(todo)} sample(s) failed (named above)", file=sys.stderr)
-    return 1 if failures else 0
+    if failed:
+        shown = ", ".join(failed[:10]) + (f", and {len(failed) - 10} more" if len(failed) > 10 else "")
+        print(f"{len(failed)} of {len(todo)} sample(s) failed: {shown} (the reasons are above)", file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -108,9 +108,11 @@ def prepare_sparse(sparse: Any, hw: tuple[int, int], min_points: int = 2) -> tup
         log.warning("sparse depth: %d NaN/inf and %d negative value(s) treated as missing", n_nan, n_neg)
     valid = ~bad & (arr > 0)
     n = int(valid.sum())
-    if n and float(np.median(arr[valid])) > 1000:
-        log.warning("sparse depth: the median point is %.0f; it looks like millimetres, and the pipeline takes "
-                    "metres", float(np.median(arr[valid])))
+    median = float(np.median(arr[valid])) if n else 0.0
+    if median > 100:  # scenes in metres rarely have a median point beyond 100 m
+        unit, factor = ("millimetres", 1000) if median > 1000 else ("centimetres", 100)
+        log.warning("sparse depth: the median point is %.0f; it looks like %s (divide by %d), and the pipeline "
+                    "takes metres", median, unit, factor)
     if n < min_points:
         raise InputError(f"sparse depth has {n} valid point(s); at least {min_points} are needed to fit "
                          "scale and shift" + (" (all were NaN/inf/negative)" if bad.any() and n == 0 else ""))

@@ -338,7 +338,8 @@ def test_infer_folder_mode_goes_on_past_a_bad_sample_and_continues_a_run(setup, 
     assert infer_main(args) == 1
     captured = capsys.readouterr()
     assert f"error: {imgs / 'c.png'}: sparse depth file {sparse / 'c.npy'} does not exist" in captured.err
-    assert f"{imgs / 'b.png'}:" in captured.err and "2 of 3 sample(s) failed" in captured.err
+    assert f"{imgs / 'b.png'}:" in captured.err
+    assert "2 of 3 sample(s) failed: b.png, c.png (the reasons are above)" in captured.err
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.npy"]
     written = (tmp_path / "out" / "a.npy").stat().st_mtime_ns
     assert infer_main(args) == 2 and "a.npy exists; pass --force to replace it or --skip-existing" in capsys.readouterr().err
@@ -446,7 +447,17 @@ def test_an_input_too_large_for_free_memory_is_refused_before_it_runs(setup, mon
     monkeypatch.undo()
     with caplog.at_level(logging.WARNING):
         pipe(np.zeros((32, 48, 3), np.uint8), _sparse(32, 48) * 1000)  # millimetres
-    assert "looks like millimetres" in caplog.text
+    assert "looks like millimetres (divide by 1000)" in caplog.text
+
+
+def test_a_sparse_map_in_centimetres_or_millimetres_is_named(caplog):
+    from ssd_jax.pipeline import prepare_sparse
+
+    for factor, unit in ((1, None), (100, "centimetres (divide by 100)"), (1000, "millimetres (divide by 1000)")):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            prepare_sparse(_sparse(32, 48) * factor, (32, 48))  # 1..8 m, a median near 4.5 m
+        assert (f"looks like {unit}" in caplog.text) if unit else "looks like" not in caplog.text
 
 
 def test_a_damaged_checkpoint_is_named_wherever_it_is_loaded(setup, tmp_path, capsys):

@@ -219,6 +219,13 @@ def test_eval_run_names_corrupt_arrays_a_non_finite_prediction_and_bad_options(s
     assert f"{data / 'gt' / names[2]}.npy is not a [H, W] array of metres" in st["not_evaluated"][names[2]]
     assert st["not_evaluated"][names[3]] == "non-finite prediction on valid GT pixels"
     assert math.isnan(st["mae"])
+    # A corrupt camera matrix is that sample's error too.
+    (data / "gt" / f"{names[0]}.npy").write_bytes((setup / "data" / "gt" / f"{names[0]}.npy").read_bytes())
+    (data / "intrinsics").mkdir(exist_ok=True)
+    (data / "intrinsics" / f"{names[0]}.txt").write_text("1 2 three\n")
+    assert run_main(["--data", str(data), "--method", "interpolation", "--out", str(tmp_path / "k"), "--no-progress"]) == 1
+    st = json.loads((tmp_path / "k" / "summary.json").read_text())["settings"]["stored"]
+    assert f"{data / 'intrinsics' / names[0]}.txt is not a 3x3 camera matrix" in st["not_evaluated"][names[0]]
     capsys.readouterr()
     # A negative processing resolution is refused before anything is read or written.
     bad = tmp_path / "neg"

@@ -59,12 +59,24 @@ def test_checkpoint_and_export_with_force_keep_the_users_files(tmp_path):
         import_pipeline(tmp_path / "src", ckpt, emb)
     import_pipeline(tmp_path / "src", ckpt, emb, overwrite=True)
     assert (ckpt / "README.txt").read_text() == "the user's"
-    params, _ = load_checkpoint(ckpt)
+    params, config = load_checkpoint(ckpt)
+    # NaN params (a diverged fine-tune) are refused before anything is written.
+    from ssd_jax.checkpoint import CheckpointError, save_checkpoint
+
+    bad = {**params, "text_embedding": np.where(np.arange(params["text_embedding"].size).reshape(
+        params["text_embedding"].shape) == 3, np.nan, params["text_embedding"])}
+    with pytest.raises(CheckpointError, match=r"1 param array\(s\) hold NaN or inf, e.g. \['text_embedding'\]"):
+        save_checkpoint(tmp_path / "nan_ckpt", bad, config)
+    assert not (tmp_path / "nan_ckpt").exists()
 
     folder = tmp_path / "export"
     _tree(folder, {"notes.txt": "the user's", "vae/config.json": json.dumps({"stale": True})})
     with pytest.raises(FileExistsError, match="only what the export writes is replaced"):
         export_pipeline(ckpt, folder)
+    (tmp_path / "a_file").write_text("the user's")
+    with pytest.raises(FileExistsError, match="is a file, not a folder"):
+        export_pipeline(ckpt, tmp_path / "a_file", overwrite=True)
+    assert (tmp_path / "a_file").read_text() == "the user's"
     export_pipeline(ckpt, folder, overwrite=True)
     assert (folder / "notes.txt").read_text() == "the user's"
     assert "stale" not in json.loads((folder / "vae" / "config.json").read_text())

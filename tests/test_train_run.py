@@ -241,6 +241,18 @@ def test_data_parallel_step_equals_single_device(tmp_path):
         assert r["noise_fraction"] < 0.5 and r["noise_update_over_lr"] <= 1.1, (name, r)
 
 
+def test_a_signal_before_the_training_steps_is_one_line_too(tmp_path):
+    proc = _run(tmp_path / "w", "steps=400", f"synthetic_dir={tmp_path / 's'}", wait=False)
+    deadline = time.time() + 300
+    first = proc.stdout.readline()  # "devices: ..." is logged by setup, before the first step
+    while "devices:" not in first and proc.poll() is None and time.time() < deadline:
+        first = proc.stdout.readline()
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in out, first + out
+    assert "rerun the same command to resume" in out
+
+
 def test_sigterm_saves_the_step_reached_and_says_how_to_resume(tmp_path):
     proc = _run(tmp_path / "w", "steps=400", "save_every=1000", f"synthetic_dir={tmp_path / 's'}", wait=False)
     metrics = tmp_path / "w" / "metrics.jsonl"
@@ -296,6 +308,13 @@ def test_an_unreadable_latest_checkpoint_is_set_aside_and_the_previous_one_used(
     ckpts = TrainCheckpoints(tmp_path / "c", keep=5)
     with pytest.raises(TrainCheckpointError, match="no training checkpoint in .* can be read"):
         ckpts.restore_newest(like)
+    # The run's setup reads the newest meta first: none readable is the same error, not a silent step 0.
+    for step in (5, 6):
+        ckpts.save(step, like, {"pos": step}, {"config": {}})
+        (tmp_path / "c" / str(step) / "meta" / "metadata").write_bytes(b"\x00")
+    ckpts.manager.reload()
+    with pytest.raises(TrainCheckpointError, match=r"no training checkpoint in .* can be read \(steps 6, 5 were set aside"):
+        ckpts.newest_meta()
     ckpts.close()
 
 
@@ -337,7 +356,10 @@ def test_config_errors_are_named_and_an_identical_resume_differs_in_nothing():
 
     for bad, message in (("save_every=0", "save_every must be a positive integer"),
                          ("micro_batch=0", "micro_batch must be a positive integer"),
-                         ("density_max=2", "density_max <= 1"), ("synthetic_size=30x30", "multiple of 8")):
+                         ("density_max=2", "density_max <= 1"), ("synthetic_size=30x30", "multiple of 8"),
+                         ("steps=abc", "steps expects an integer, got 'abc'"), ("lr_unet=x", "lr_unet expects a number"),
+                         ("grad_clip=nan", "grad_clip expects a finite number"), ("grad_clip=0", "grad_clip must be > 0"),
+                         ("weight_decay=-1", "weight_decay must be >= 0"), ("adam_b2=1", r"adam_b2 must be in \[0, 1\)")):
         with pytest.raises(ValueError, match=message):
             apply_overrides(PRESETS["demo"], [bad])
     cfg = PRESETS["paper"]
@@ -460,3 +482,18 @@ def test_a_workdir_holding_a_users_files_needs_force(tmp_path, capsys):
     (legacy / "config.json").write_text("{}")
     claim_workdir(legacy)
     assert (legacy / MARK).is_file()
+
+
+def test_a_missing_data_folder_is_named_before_the_model_loads(tmp_path, capsys):
+    from train.run import main
+
+    hs = tmp_path / "hypersim"
+    (hs / "train").mkdir(parents=True)
+    args = ["--config", "paper", "--workdir", str(tmp_path / "w"), "--init", str(tmp_path / "no_ckpt"),
+            "--hypersim", str(hs), "--vkitti", str(tmp_path / "nowhere")]
+    assert main(args) == 2  # --init does not exist either: the data is checked first, in a second
+    err = capsys.readouterr().err
+    assert f"error: Hypersim: no {hs / 'train' / 'filename_meta_train.csv'} (expected Marigold's preprocessed layout)" in err
+    (hs / "train" / "filename_meta_train.csv").write_text("rgb_path,depth_path\na.png,a.png\n")
+    assert main(args) == 2
+    assert f"error: Virtual KITTI 2: {tmp_path / 'nowhere'} does not exist" in capsys.readouterr().err

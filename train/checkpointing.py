@@ -120,11 +120,14 @@ class TrainCheckpoints:
 
     def newest_meta(self) -> tuple[int, dict] | None:
         """(step, meta) of the newest step whose meta reads; unreadable steps are set aside."""
-        for step in sorted(self.manager.all_steps(), reverse=True):
+        steps = sorted(self.manager.all_steps(), reverse=True)
+        for step in steps:
             try:
                 return step, self.meta(step)
             except Exception as e:  # Orbax raises many types for missing or truncated files
                 self._set_aside(step, e)
+        if steps:
+            raise self._none_readable(steps)
         return None
 
     def restore_newest(self, like_state: Any) -> tuple[int, Any, dict, dict] | None:
@@ -145,10 +148,13 @@ class TrainCheckpoints:
                         "condition_mask changes it: rerun with the original command or another --workdir") from None
                 self._set_aside(step, e)
         if steps:
-            raise TrainCheckpointError(f"no training checkpoint in {self.directory} can be read (steps "
-                                       f"{', '.join(map(str, steps))} were set aside as N.unreadable); "
-                                       "rerun to start from step 0")
+            raise self._none_readable(steps)
         return None
+
+    def _none_readable(self, steps: list[int]) -> TrainCheckpointError:
+        return TrainCheckpointError(f"no training checkpoint in {self.directory} can be read (steps "
+                                    f"{', '.join(map(str, steps))} were set aside as N.unreadable); "
+                                    "rerun to start from step 0")
 
     def close(self) -> None:
         self.manager.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 from ssd_jax.sizes import format_size, parse_size
@@ -80,9 +81,15 @@ class TrainConfig:
                              f"{self.density_min} and {self.density_max}")
         if not 0 <= self.hypersim_fraction <= 1:
             raise ValueError(f"hypersim_fraction must be in [0, 1], got {self.hypersim_fraction}")
-        for name in ("lr_decoder", "lr_unet", "adam_eps"):
+        for name in ("lr_decoder", "lr_unet", "adam_eps", "grad_clip"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("weight_decay", "final_lr_ratio"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("adam_b1", "adam_b2"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
         if min(self.synthetic_size) < 8 or any(v % 8 for v in self.synthetic_size):
             raise ValueError(f"synthetic_size must be a multiple of 8 on both sides, got {format_size(self.synthetic_size)}")
         if self.dtype not in ("float32", "bfloat16"):
@@ -114,10 +121,14 @@ def _parse_value(field: dataclasses.Field, text: str) -> Any:
         if text.lower() in ("0", "false", "no", "off"):
             return False
         raise ValueError(f"{field.name} expects true/false, got {text!r}")
-    if typ == "int":
-        return int(text)
-    if typ == "float":
-        return float(text)
+    if typ in ("int", "float"):
+        try:
+            value = int(text) if typ == "int" else float(text)
+        except ValueError:
+            raise ValueError(f"{field.name} expects {'an integer' if typ == 'int' else 'a number'}, got {text!r}") from None
+        if typ == "float" and not math.isfinite(value):
+            raise ValueError(f"{field.name} expects a finite number, got {text!r}")
+        return value
     if typ.startswith("tuple[str"):
         return tuple(p.strip() for p in text.split(",") if p.strip())
     if field.name == "synthetic_size":

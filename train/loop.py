@@ -84,6 +84,7 @@ def setup(cfg: TrainConfig, workdir: Path) -> Session:
         log.info("the run in %s predates the 3-channel condition: resuming it with condition_mask=true", workdir)
         cfg = dataclasses.replace(cfg, condition_mask=True)
     (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
+    datasets, weights, eval_set = build_datasets(cfg, workdir)  # first: a wrong data path costs no model load
     params, ssd_config = build_model(cfg)
     trainable, frozen = split_params(params)
     trainable = jax.device_put(trainable, param_shardings(trainable, mesh, cfg.shard_params))
@@ -95,7 +96,6 @@ def setup(cfg: TrainConfig, workdir: Path) -> Session:
     replicated = NamedSharding(mesh, P())
     opt_state = jax.device_put(opt_state, jax.tree_util.tree_map(
         lambda x: x.sharding if isinstance(x.sharding, NamedSharding) else replicated, opt_state))
-    datasets, weights, eval_set = build_datasets(cfg, workdir)
     local_batch = cfg.micro_batch * jax.local_device_count()
     it = training_iterator(datasets, weights, local_batch, cfg.seed + 1000 * jax.process_index(),
                            (cfg.density_min, cfg.density_max), cfg.hflip, cfg.skip_corrupt, cfg.num_workers)

@@ -13,6 +13,7 @@ command again), ``metrics.jsonl``, ``tb/`` (TensorBoard), ``predictions.png``, `
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from ssd_jax.runtime.cli_logging import setup_logging
 
 from .checkpointing import TrainCheckpointError
 from .config import PRESETS, apply_overrides
+from .data.datasets import DataError
 from .loop import Stopped, WorkdirError, run
 
 
@@ -61,7 +63,20 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Signalled(BaseException):
+    """SIGTERM outside the training steps (setup, evaluation, export), raised like Ctrl-C's KeyboardInterrupt."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_signalled(signum, frame):
+    raise _Signalled(signum)
+
+
 def main(argv=None) -> int:
+    signal.signal(signal.SIGTERM, _raise_signalled)  # the training loop defers it to a step boundary
     p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose)
@@ -80,7 +95,11 @@ def main(argv=None) -> int:
     except Stopped as e:
         print(str(e), flush=True)
         return 128 + e.signum
-    except (TrainCheckpointError, CheckpointError, WorkdirError) as e:
+    except (KeyboardInterrupt, _Signalled) as e:
+        print("stopped outside the training steps (setting up, evaluating or exporting); every checkpoint saved "
+              "is kept: rerun the same command to resume", flush=True)
+        return 128 + getattr(e, "signum", signal.SIGINT)
+    except (TrainCheckpointError, CheckpointError, WorkdirError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print_summary(summary)

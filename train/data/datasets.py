@@ -25,6 +25,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ssd_jax.runtime.reading import pil_to_rgb
+
 HYPERSIM_RELEASE_SIZE = (768, 1024)  # H, W of Marigold's preprocessed Hypersim
 VKITTI_RELEASE_SIZE = (375, 1242)  # H, W of Virtual KITTI 2's frames
 VKITTI_VARIATIONS = ("morning", "fog", "rain", "sunset", "overcast")  # the paper's weather variations
@@ -38,7 +40,7 @@ class DataError(RuntimeError):
 def _read_rgb(path: Path) -> np.ndarray:
     try:
         with Image.open(path) as im:
-            return np.asarray(im.convert("RGB"))
+            return pil_to_rgb(im)  # 16-bit greyscale scaled to 8 bit, not clipped
     except FileNotFoundError:
         raise DataError(f"missing image file {path}") from None
     except Exception as e:  # PIL raises several error types for corrupt files
