@@ -48,6 +48,7 @@ class EvalRequest:
     dtype: str = "float32"
     name: str | None = None
     progress: bool = True
+    sampling: tuple[int, int, int] | None = None  # marigold-ls: (steps, ensemble, seed)
 
 
 @dataclasses.dataclass
@@ -83,12 +84,24 @@ def open_run(req: EvalRequest) -> Run:
         resolution, processing_hw = protocol.processing_resolution, protocol.processing_size
     else:
         resolution, processing_hw = req.processing_resolution, None
-    name = req.name or (f"{req.method}:{req.checkpoint.resolve().name}" if req.checkpoint else req.method)
+    label = req.method
+    if req.sampling:
+        from ssd_jax.pipeline import InputError, Sampling
+
+        try:
+            Sampling(*req.sampling)
+        except InputError as e:
+            raise EvalError(f"--{e}") from None
+        steps, ensemble, seed = req.sampling
+        label += f"({steps} steps, E={ensemble}, seed {seed})"
+    name = req.name or (f"{label}:{req.checkpoint.resolve().name}" if req.checkpoint else label)
     config = {"data": str(Path(req.data).resolve()), "dataset": evalset.dataset, "method": name,
               "algorithm": req.method, "checkpoint": str(Path(req.checkpoint).resolve()) if req.checkpoint else None,
               "dtype": req.dtype if req.checkpoint else None, "processing_resolution": resolution,
               "processing_size": list(processing_hw) if processing_hw else None,
               "protocol": protocol.to_dict(), "seed": SEED}
+    if req.sampling:
+        config["sampling"] = dict(zip(("steps", "ensemble", "seed"), req.sampling))
     names = evalset.names[: req.limit] if req.limit else evalset.names
     return Run(req, evalset, config, names, resolution, processing_hw)
 
@@ -139,10 +152,11 @@ def load_method(run: Run):
     if req.method == "interpolation":
         return Interpolation()
     from ssd_jax.checkpoint import CheckpointError
+    from ssd_jax.configs import ConfigError
 
     try:
-        return SSD(req.checkpoint, req.dtype, run.resolution, run.processing_hw, req.method)
-    except CheckpointError as e:
+        return SSD(req.checkpoint, req.dtype, run.resolution, run.processing_hw, req.method, req.sampling)
+    except (CheckpointError, ConfigError) as e:
         raise EvalError(str(e)) from None
 
 

@@ -19,16 +19,18 @@ class Interpolation:
 class SSD:
     """Marigold-SSD from an inference checkpoint (``python -m convert`` or ``train.run``'s export);
     ``method="e2e-ls"``: its single-step baseline, the plain VAE decoder + least squares (a freshly
-    converted Marigold-E2E checkpoint only). ``processing_hw``: an explicit (H, W) processing size."""
+    converted Marigold-E2E checkpoint only); ``method="marigold-ls"``: Marigold + LS with
+    ``sampling = (steps, ensemble, seed)``. ``processing_hw``: an explicit (H, W) processing size."""
 
     def __init__(self, checkpoint: str | Path, dtype: str = "float32", processing_resolution: int = 768,
-                 processing_hw: tuple[int, int] | None = None, method: str = "ssd"):
-        from ssd_jax.pipeline import Pipeline
+                 processing_hw: tuple[int, int] | None = None, method: str = "ssd",
+                 sampling: tuple[int, int, int] | None = None):
+        from ssd_jax.pipeline import Pipeline, Sampling
         from ssd_jax.runtime import compile_cache
 
         compile_cache.enable()
         self.pipeline = Pipeline.from_checkpoint(checkpoint, dtype=dtype, processing_resolution=processing_resolution,
-                                                 method=method)
+                                                 method=method, sampling=Sampling(*sampling) if sampling else None)
         self.processing_hw = processing_hw
 
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:

@@ -1,7 +1,8 @@
 """Dense metric depth from an RGB image and a sparse depth map.
 
     python -m ssd_jax.infer --checkpoint CKPT --image IMG.png --sparse SPARSE.npy --out DEPTH.npy
-        [--processing-resolution N] [--vis DEPTH.png] [--dtype float32|bfloat16] [--method ssd|e2e-ls]
+        [--processing-resolution N] [--vis DEPTH.png] [--dtype float32|bfloat16]
+        [--method ssd|e2e-ls|marigold-ls [--steps N] [--ensemble E] [--seed S]]
 
 Folder mode: ``--image DIR --sparse DIR --out DIR [--vis DIR]`` pairs ``DIR/name.png`` (or
 .jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and ``VIS/name.png``); a sample
@@ -26,6 +27,7 @@ from .runtime import cpu_process
 from .runtime.cli_logging import setup_logging
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+METHODS = ("ssd", "e2e-ls", "marigold-ls")  # ssd_jax.pipeline.ALL_METHODS (not imported here: --help stays fast)
 
 
 class UsageError(Exception):
@@ -116,9 +118,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vis", type=Path, help="colour-mapped depth PNG (or folder)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                    help="compute dtype; params stay float32 (default: %(default)s; bfloat16 belongs to GPUs)")
-    p.add_argument("--method", choices=("ssd", "e2e-ls"), default="ssd",
+    p.add_argument("--method", choices=METHODS, default="ssd",
                    help="ssd: Marigold-SSD (default); e2e-ls: the plain VAE decoder without the condition, then "
-                        "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint)")
+                        "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint); "
+                        "marigold-ls: Marigold's multi-step DDIM sampling, then least squares (Marigold + LS; a "
+                        "converted Marigold checkpoint)")
+    p.add_argument("--steps", type=int, default=50, help="marigold-ls: DDIM steps (default: %(default)s, the paper's)")
+    p.add_argument("--ensemble", type=int, default=1,
+                   help="marigold-ls: ensemble members, combined by their median (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2024, help="marigold-ls: the seed of the members' x_T (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace existing outputs (never an input)")
     p.add_argument("--skip-existing", action="store_true",
                    help="folder mode: leave out the samples whose outputs exist (to continue a run)")
@@ -132,6 +140,7 @@ def main(argv=None) -> int:
     setup_logging(args.verbose, "%(levelname)s: %(message)s")
 
     from .checkpoint import CheckpointError
+    from .configs import ConfigError
     from .runtime import compile_cache
 
     compile_cache.enable()
@@ -141,6 +150,12 @@ def main(argv=None) -> int:
     try:
         if args.processing_resolution < 0:
             raise UsageError(f"--processing-resolution must be >= 0 (0 = native), got {args.processing_resolution}")
+        from .pipeline import Sampling
+
+        try:
+            sampling = Sampling(args.steps, args.ensemble, args.seed)
+        except InputError as e:
+            raise UsageError(f"--{e}") from None
         pairs = _pairs(args.image, args.sparse, args.out, args.vis)
         todo = _check_outputs(pairs, [args.checkpoint], args.force, args.skip_existing)
     except UsageError as e:
@@ -161,8 +176,9 @@ def main(argv=None) -> int:
             return 2
     try:
         pipe = Pipeline.from_checkpoint(args.checkpoint, dtype=args.dtype,
-                                        processing_resolution=args.processing_resolution, method=args.method)
-    except CheckpointError as e:
+                                        processing_resolution=args.processing_resolution, method=args.method,
+                                        sampling=sampling)
+    except (CheckpointError, ConfigError) as e:  # ConfigError: e.g. more --steps than the scheduler has
         print(f"error: {e}", file=sys.stderr)
         return 2
     failed: list[str] = []

@@ -63,7 +63,7 @@ def predict_ls(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Arra
     rgb ``[B, Hp, Wp, 3]`` in [-1, 1] (processing grid, padded to a multiple of 8); noise
     ``[B, E, h, w, 4]`` (:func:`latent_size`) (x_T of each of E ensemble members); sparse/valid ``[B, H, W]``
     metres at the input resolution; crop: the unpadded processing size.
-    Returns ``(depth [B, H, W] metres, members [B, E, H, W] metres, degenerate [B] bool)``.
+    Returns ``(depth [B, H, W] metres, relative [B, E, H, W] in [-1, 1] per member, degenerate [B] bool)``.
     """
     b, e = noise.shape[:2]
     latent = jnp.repeat(model.encode_rgb(params, rgb), e, axis=0)  # [B*E, h, w, 4], member-major per image
@@ -76,4 +76,4 @@ def predict_ls(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Arra
     members, degenerate = align(rel, jnp.repeat(sparse, e, axis=0), jnp.repeat(valid, e, axis=0))
     members = members.reshape((b, e) + members.shape[1:])
     median = jnp.sort(members, axis=1)[:, (e - 1) // 2]  # the lower middle for even E, as torch.median
-    return median, members, degenerate.reshape(b, e).any(axis=1)
+    return median, rel.reshape((b, e) + rel.shape[1:]), degenerate.reshape(b, e).any(axis=1)

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import marigold
 from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint
 from .configs import SSDConfig
 from .model import METHODS, SSDModel
@@ -152,24 +153,51 @@ class Prediction:
     scale_shift_degenerate: bool
 
 
+ALL_METHODS = (*METHODS, "marigold-ls")
+PLAIN_DECODER_METHODS = ("e2e-ls", "marigold-ls")  # need D itself: a freshly converted checkpoint
+
+
+@dataclasses.dataclass(frozen=True)
+class Sampling:
+    """Multi-step settings (``marigold-ls``): DDIM steps, ensemble members, the seed of their x_T."""
+
+    steps: int = marigold.DEFAULT_STEPS
+    ensemble: int = 1
+    seed: int = 2024  # Marigold-DC's default
+
+    def __post_init__(self):
+        for name, low in (("steps", 1), ("ensemble", 1), ("seed", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
 class Pipeline:
     """``Pipeline.from_checkpoint(path)(image, sparse) -> depth [H, W] float32 metres``.
 
-    ``method``: ``"ssd"`` (Marigold-SSD) or ``"e2e-ls"`` (the plain VAE decoder without the
-    condition, then the least-squares fit: Marigold-E2E + LS on a freshly converted checkpoint).
+    ``method``: ``"ssd"`` (Marigold-SSD), ``"e2e-ls"`` (the plain VAE decoder without the
+    condition, then the least-squares fit: Marigold-E2E + LS on a freshly converted checkpoint) or
+    ``"marigold-ls"`` (Marigold's multi-step DDIM sampling, ``sampling``, then the fit per member
+    and their median: Marigold + LS on a converted Marigold checkpoint, :mod:`ssd_jax.marigold`).
     """
 
     def __init__(self, params: Mapping, config: SSDConfig, dtype: Any = jnp.float32,
                  processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd",
-                 conv_algorithm: str | None = None):
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+                 conv_algorithm: str | None = None, sampling: Sampling | None = None):
+        if method not in ALL_METHODS:
+            raise ValueError(f"method must be one of {ALL_METHODS}, got {method!r}")
         _check_resolution(processing_resolution)
         self.model = SSDModel(config, dtype, conv_algorithm=conv_algorithm)
         self.params = jax.device_put(jax.tree_util.tree_map(jnp.asarray, dict(params)))
         self.processing_resolution = processing_resolution
         self.method = method
-        self._predict = jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))
+        self.sampling = sampling or Sampling()
+        if method == "marigold-ls":
+            schedule = marigold.schedule_for(self.model, self.sampling.steps)
+            self._predict = jax.jit(lambda params, rgb, noise, sparse, valid, crop: marigold.predict_ls(
+                self.model, params, rgb, noise, sparse, valid, schedule, crop), static_argnames=("crop",))
+        else:
+            self._predict = jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))
         self._compiled: dict = {}  # (input shapes, processing size) -> compiled forward
 
     def _compiled_for(self, args: tuple, size: tuple[int, int]):
@@ -188,15 +216,16 @@ class Pipeline:
     @classmethod
     def from_checkpoint(cls, path: str | Path, dtype: Any = jnp.float32,
                         processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd",
-                        conv_algorithm: str | None = None) -> Pipeline:
+                        conv_algorithm: str | None = None, sampling: Sampling | None = None) -> Pipeline:
         """``method="e2e-ls"`` needs a checkpoint whose D_C decoder is still the VAE's (``python -m
         convert`` of a Marigold-E2E folder): a fine-tuned SSD checkpoint raises ``CheckpointError``."""
         params, config = load_checkpoint(path)
-        if method == "e2e-ls" and not decoder_is_vae(path, params):
+        if method in PLAIN_DECODER_METHODS and not decoder_is_vae(path, params):
+            source = "Marigold-E2E" if method == "e2e-ls" else "Marigold"
             raise CheckpointError(
-                f"{path} is a fine-tuned Marigold-SSD checkpoint: it has no plain VAE decoder, so e2e-ls cannot run "
-                "from it; convert the Marigold-E2E folder itself (python -m convert --src DIR --out CKPT)")
-        return cls(params, config, dtype, processing_resolution, method, conv_algorithm)
+                f"{path} is a fine-tuned Marigold-SSD checkpoint: it has no plain VAE decoder, so {method} cannot run "
+                f"from it; convert the {source} folder itself (python -m convert --src DIR --out CKPT)")
+        return cls(params, config, dtype, processing_resolution, method, conv_algorithm, sampling)
 
     def __call__(self, image: Any, sparse: Any, processing_resolution: int | None = None,
                  processing_hw: tuple[int, int] | None = None) -> np.ndarray:
@@ -219,9 +248,17 @@ class Pipeline:
         psize = (padded(size[0]), padded(size[1]))
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
         rgb_proc = resize_and_pad(jnp.asarray(rgb[None]), size, psize)
-        args = (self.params, rgb_proc, jnp.asarray(grid[None]), jnp.asarray(grid_valid[None]),
-                jnp.asarray(depth[None]), jnp.asarray(valid[None]))
-        out, rel, degenerate = self._compiled_for(args, size)(*args)
+        if self.method == "marigold-ls":
+            s = self.sampling
+            noise = jax.random.normal(jax.random.PRNGKey(s.seed), (1, s.ensemble, *marigold.latent_size(self.model, psize),
+                                                                  self.model.config.vae.latent_channels))
+            args = (self.params, rgb_proc, noise, jnp.asarray(depth[None]), jnp.asarray(valid[None]))
+            out, rel, degenerate = self._compiled_for(args, size)(*args)
+            rel = rel[:, 0]  # the first member's relative depth
+        else:
+            args = (self.params, rgb_proc, jnp.asarray(grid[None]), jnp.asarray(grid_valid[None]),
+                    jnp.asarray(depth[None]), jnp.asarray(valid[None]))
+            out, rel, degenerate = self._compiled_for(args, size)(*args)
         degenerate = bool(np.asarray(degenerate)[0])
         if degenerate:
             log.warning("the prediction is constant over the sparse points: depth set to their mean")

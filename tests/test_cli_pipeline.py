@@ -69,6 +69,22 @@ def test_infer_e2e_ls_needs_the_plain_decoder(setup, tmp_path, capsys):
         assert infer_main(["--checkpoint", str(tmp_path / "e2e_ckpt"), *args, "--out", str(tmp_path / f"{method}.npy"),
                            "--method", method]) == 0
     np.testing.assert_allclose(np.load(tmp_path / "e2e-ls.npy"), np.load(tmp_path / "ssd.npy"), rtol=1e-5, atol=1e-5)
+    # Marigold + LS from the same Marigold-style folder: seeded, so the same command gives the same map.
+    mls = ["--checkpoint", str(tmp_path / "e2e_ckpt"), *args, "--method", "marigold-ls", "--steps", "2", "--ensemble", "2"]
+    for i in (0, 1):
+        assert infer_main([*mls, "--out", str(tmp_path / f"mls{i}.npy")]) == 0
+    a = np.load(tmp_path / "mls0.npy")
+    assert a.shape == (30, 45) and np.all(np.isfinite(a))
+    np.testing.assert_array_equal(a, np.load(tmp_path / "mls1.npy"))
+    assert infer_main([*mls, "--seed", "7", "--out", str(tmp_path / "mls7.npy")]) == 0
+    assert np.abs(np.load(tmp_path / "mls7.npy") - a).max() > 1e-4  # another x_T
+    capsys.readouterr()
+    assert infer_main([*mls, "--steps", "0", "--out", str(tmp_path / "bad.npy")]) == 2
+    assert "--steps must be an integer >= 1, got 0" in capsys.readouterr().err
+    assert infer_main([*mls, "--steps", "5000", "--out", str(tmp_path / "bad.npy")]) == 2
+    assert "sampling steps must be in [1, 1000], got 5000" in capsys.readouterr().err
+    assert infer_main([*mls, "--checkpoint", str(d / "ckpt"), "--out", str(tmp_path / "bad.npy")]) == 2
+    assert "so marigold-ls cannot run from it; convert the Marigold folder itself" in capsys.readouterr().err
 
 
 def test_embedding_is_the_padded_77_token_clip_output(setup):

@@ -267,6 +267,13 @@ def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_de
     lat = [float(r["latency_s"]) for r in e2e]
     assert st["latency_first_s"] == pytest.approx(lat[0]) and st["latency_mean_s"] == pytest.approx(np.mean(lat[1:]))
     assert "time per image: mean" in capsys.readouterr().out
+    # Marigold + LS: its settings name the run and are kept in run.json.
+    assert run_main([*common, "--method", "marigold-ls", "--steps", "2", "--out", str(tmp_path / "mls")]) == 0
+    summary = json.loads((tmp_path / "mls" / "summary.json").read_text())
+    assert summary["method"] == "marigold-ls(2 steps, E=1, seed 2024):e2e_ckpt" and summary["algorithm"] == "marigold-ls"
+    assert summary["sampling"] == {"steps": 2, "ensemble": 1, "seed": 2024} and summary["settings"]["stored"]["evaluated"] == 2
+    assert run_main([*common, "--method", "marigold-ls", "--steps", "3", "--out", str(tmp_path / "mls")]) == 2
+    assert "holds results of a different run" in capsys.readouterr().err
     # A checkpoint with a trained D_C (the fixture's random fusion weights) has no plain decoder.
     assert run_main(["--data", str(d / "data"), "--checkpoint", str(d / "ckpt"), "--method", "e2e-ls",
                      "--out", str(tmp_path / "refused"), "--no-progress"]) == 2

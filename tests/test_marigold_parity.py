@@ -50,11 +50,11 @@ def test_tiny_marigold_ls_matches_torch(tiny, steps, members):
     with torch.no_grad():
         want = ref(to_nchw(rgb), torch.from_numpy(sparse[0]), to_nchw(noise[0]), steps).numpy()
     fwd = jax.jit(lambda p, r, n, s, v: marigold.predict_ls(model, p, r, n, s, v, marigold.schedule_for(model, steps)))
-    depth, members_out, degenerate = fwd(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse),
+    depth, rel, degenerate = fwd(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse),
                                          jnp.asarray(sparse > 0))
     err = float(np.abs(np.asarray(depth[0]) - want).max() / np.abs(want).max())
     print(f"marigold-ls tiny 40x32, {steps} step(s), {members} member(s): max|depth err|/max depth = {err:.2e}")
     assert err <= 1e-4 and not bool(degenerate[0])
-    assert members_out.shape == (1, members, 32, 40)
-    if members > 1:  # the members differ (their x_T do), so the median is not any one of them alone
-        assert float(jnp.abs(members_out[0, 0] - members_out[0, 1]).max()) > 1e-3
+    assert rel.shape == (1, members, 32, 40)
+    if members > 1:  # the members differ (their x_T do)
+        assert float(jnp.abs(rel[0, 0] - rel[0, 1]).max()) > 1e-3
