@@ -48,3 +48,54 @@ class TorchMarigoldLS(torch.nn.Module):
         rel = self.relative_depth(self.sample(rgb, noise, steps))
         members = torch.stack([lstsq_fit(r, sparse) for r in rel])
         return members.median(dim=0).values
+
+
+class TorchMarigoldDC(TorchMarigoldLS):
+    """Marigold-DC written from its algorithm (prs-eth/Marigold-DC ``marigold_dc.py``): per DDIM
+    step, the UNet's x0 decoded and mapped to metric by ``scale^2 * range * d + shift^2 * lower``,
+    L1 + MSE on the sparse points back-propagated to the latent, scale and shift (the latent's
+    gradient rescaled to the predicted epsilon's norm), an Adam step, then the DDIM step."""
+
+    def metric(self, latent, scale, shift, sparse, lower, span):
+        d = (self.relative_depth(latent)[:, None] + 1) / 2  # [E, 1, h, w] in [0, 1]
+        if d.shape[-2:] != sparse.shape:
+            d = torch.nn.functional.interpolate(d, size=sparse.shape, mode="bilinear", align_corners=False)
+        return (scale ** 2) * span * d[:, 0] + (shift ** 2) * lower
+
+    def forward(self, rgb, sparse, noise, steps, lr_latent=0.05, lr_affine=0.005, trace=None):
+        """``rgb [1, 3, H, W]``, ``sparse [H, W]`` (at the processing size here), ``noise [E, 4, h, w]``
+        -> metric depth ``[H, W]``, the median over members (each run on its own, as the original
+        loops over them). ``trace``: a list that gets (latent, scale, shift) after each step."""
+        with torch.no_grad():
+            image_latent = self.vae.encode(rgb).latent_dist.mean * self.scaling
+        mask = sparse > 0
+        lower = sparse[mask].min().item()
+        span = sparse[mask].max().item() - lower
+        self.scheduler.set_timesteps(steps)
+        out = []
+        for member in range(noise.shape[0]):
+            scale = torch.nn.Parameter(torch.ones(1))
+            shift = torch.nn.Parameter(torch.ones(1))
+            latent = torch.nn.Parameter(noise[member:member + 1].clone())
+            opt = torch.optim.Adam([{"params": [scale, shift], "lr": lr_affine}, {"params": [latent], "lr": lr_latent}])
+            for t in self.scheduler.timesteps:
+                opt.zero_grad()
+                v = self.unet(torch.cat([image_latent, latent], dim=1), t, self.text_embedding).sample
+                with torch.no_grad():
+                    a = self.scheduler.alphas_cumprod[t]
+                    eps = a ** 0.5 * v + (1 - a) ** 0.5 * latent
+                x0 = self.scheduler.step(v, t, latent).pred_original_sample
+                pred = self.metric(x0, scale, shift, sparse, lower, span)[0]
+                loss = torch.nn.functional.l1_loss(pred[mask], sparse[mask]) + \
+                    torch.nn.functional.mse_loss(pred[mask], sparse[mask])
+                loss.backward()
+                with torch.no_grad():
+                    latent.grad *= torch.linalg.norm(eps).item() / max(torch.linalg.norm(latent.grad).item(), 1e-8)
+                opt.step()
+                with torch.no_grad():
+                    latent.data = self.scheduler.step(v, t, latent).prev_sample
+                if trace is not None and member == 0:
+                    trace.append((latent.detach().clone(), scale.item(), shift.item()))
+            with torch.no_grad():
+                out.append(self.metric(latent, scale, shift, sparse, lower, span)[0])
+        return torch.stack(out).median(dim=0).values

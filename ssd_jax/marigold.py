@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from .depth.align import align
 from .model import SSDModel
-from .sampling.ddim import DDIMSchedule, ddim_schedule, ddim_step
+from .sampling.ddim import DDIMSchedule, ddim_schedule, ddim_step, x0_and_eps
 
 DEFAULT_STEPS = 50  # the paper's Sec. 3: "DDIM sampler for 50 denoising steps"
 
@@ -77,3 +77,83 @@ def predict_ls(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Arra
     members = members.reshape((b, e) + members.shape[1:])
     median = jnp.sort(members, axis=1)[:, (e - 1) // 2]  # the lower middle for even E, as torch.median
     return median, rel.reshape((b, e) + rel.shape[1:]), degenerate.reshape(b, e).any(axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Marigold-DC (Viola et al.): the same DDIM loop, steered at each step by the sparse points.
+
+DC_STEPS = 50  # Marigold-DC's default (DDIM with "trailing" spacing, its scheduler override)
+DC_LR_LATENT, DC_LR_AFFINE = 0.05, 0.005
+
+
+def predict_dc(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Array, sparse: jax.Array,
+               valid: jax.Array, schedule: DDIMSchedule, crop: tuple[int, int] | None = None,
+               lr_latent: float = DC_LR_LATENT, lr_affine: float = DC_LR_AFFINE):
+    """Marigold-DC, as its authors' ``marigold_dc.py`` runs it, all members at once.
+
+    Per member: ``scale = shift = 1``; metric ``= scale^2 (c_max - c_min) d + shift^2 c_min`` with d the
+    decoded depth in [0, 1] (unpadded, bilinear to the input size) and c the image's sparse points.
+    Per step: the UNet's output v at ``x_t``; x0 by the scheduler; the L1 + MSE loss of x0's metric
+    map on the points, back-propagated through the decoder and the UNet to ``x_t``, scale and
+    shift; the latent's gradient rescaled to the norm of the predicted epsilon; one Adam step (lr
+    ``lr_latent`` on the latent, ``lr_affine`` on scale and shift); then the DDIM step from the
+    updated latent with the same v. Arguments and returns as :func:`predict_ls`.
+    """
+    import optax
+
+    cfg = model.config.scheduler
+    b, e = noise.shape[:2]
+    latent = jnp.repeat(model.encode_rgb(params, rgb), e, axis=0)
+    sp, vd = jnp.repeat(sparse, e, axis=0), jnp.repeat(valid, e, axis=0)  # [B*E, H, W]
+    lower = jnp.min(jnp.where(vd, sp, jnp.inf), axis=(1, 2))
+    span = jnp.max(jnp.where(vd, sp, -jnp.inf), axis=(1, 2)) - lower
+    n = jnp.maximum(vd.sum(axis=(1, 2)), 1).astype(jnp.float32)
+    emb = jnp.asarray(params["text_embedding"]).reshape((1,) + tuple(params["text_embedding"].shape[-2:]))
+    emb = jnp.broadcast_to(emb, (latent.shape[0],) + emb.shape[1:])
+    timesteps = jnp.asarray(schedule.timesteps, jnp.int32)
+    abar, abar_prev = jnp.asarray(schedule.alpha_bar), jnp.asarray(schedule.alpha_bar_prev)
+    decode = jax.checkpoint(model.decode_plain)  # its activations recomputed in the backward pass
+
+    def unit_depth(z):  # scaled latent -> [B*E, H, W] in [0, 1] at the input resolution
+        d = (decode(params, z) + 1.0) / 2.0
+        if crop is not None:
+            d = d[:, : crop[0], : crop[1]]
+        if d.shape[1:] != sp.shape[1:]:
+            d = jax.image.resize(d, (d.shape[0],) + tuple(sp.shape[1:]), "linear", antialias=False)
+        return d
+
+    def metric(z, scale, shift):
+        return (scale ** 2 * span)[:, None, None] * unit_depth(z) + (shift ** 2 * lower)[:, None, None]
+
+    def loss(variables, t, a):
+        x, scale, shift = variables
+        v = model.unet.apply({"params": params["unet"]}, jnp.concatenate([latent, x], axis=-1), t, emb)
+        v = v.astype(jnp.float32)
+        _, x0 = ddim_step(cfg, v, x, a, a)
+        err = jnp.where(vd, metric(x0, scale, shift) - sp, 0.0)
+        per_member = (jnp.abs(err).sum(axis=(1, 2)) + (err ** 2).sum(axis=(1, 2))) / n
+        return per_member.sum(), v  # members are independent: each one's gradient is its own loss's
+
+    opt_latent, opt_affine = optax.adam(lr_latent), optax.adam(lr_affine)
+    ones = jnp.ones((latent.shape[0],), jnp.float32)
+    x = noise.reshape((b * e,) + noise.shape[2:]).astype(jnp.float32)
+
+    def step(i, carry):
+        x, scale, shift, s_latent, s_affine = carry
+        t = jnp.full((x.shape[0],), timesteps[i])
+        (_, v), (gx, gscale, gshift) = jax.value_and_grad(loss, has_aux=True)((x, scale, shift), t, abar[i])
+        _, eps = x0_and_eps(v, x, abar[i], cfg.prediction_type)
+        ratio = jnp.sqrt((eps ** 2).sum(axis=(1, 2, 3))) / jnp.maximum(jnp.sqrt((gx ** 2).sum(axis=(1, 2, 3))), 1e-8)
+        update, s_latent = opt_latent.update(gx * ratio[:, None, None, None], s_latent)
+        x = x + update
+        (du, dv), s_affine = opt_affine.update((gscale, gshift), s_affine)
+        x, _ = ddim_step(cfg, v, x, abar[i], abar_prev[i])
+        return x, scale + du, shift + dv, s_latent, s_affine
+
+    carry = (x, ones, ones, opt_latent.init(x), opt_affine.init((ones, ones)))
+    x, scale, shift, _, _ = jax.lax.fori_loop(0, len(schedule), step, carry)
+    members = metric(x, scale, shift)
+    members = members.reshape((b, e) + members.shape[1:])
+    median = jnp.sort(members, axis=1)[:, (e - 1) // 2]
+    unit = unit_depth(x) * 2.0 - 1.0
+    return median, unit.reshape((b, e) + unit.shape[1:]), jnp.zeros((b,), bool)

@@ -58,3 +58,29 @@ def test_tiny_marigold_ls_matches_torch(tiny, steps, members):
     assert rel.shape == (1, members, 32, 40)
     if members > 1:  # the members differ (their x_T do)
         assert float(jnp.abs(rel[0, 0] - rel[0, 1]).max()) > 1e-3
+
+
+@pytest.mark.parametrize("steps,members", [(1, 1), (3, 2)])
+def test_tiny_marigold_dc_matches_torch(tiny, steps, members):
+    from convert.torch_marigold import TorchMarigoldDC
+
+    params, config = load_checkpoint(tiny / "ckpt")
+    ref = TorchMarigoldDC(TorchVAE.from_pretrained(tiny / "src" / "vae").eval(),
+                          TorchUNet.from_pretrained(tiny / "src" / "unet").eval(),
+                          torch.from_numpy(np.asarray(params["text_embedding"])),
+                          DDIMScheduler.from_pretrained(tiny / "src" / "scheduler")).eval()
+    for p in ref.parameters():
+        p.requires_grad_(False)
+    model = SSDModel(config)
+    rgb, sparse, noise = _inputs(32, 40, members, marigold.latent_size(model, (32, 40)))
+    want = ref(to_nchw(rgb), torch.from_numpy(sparse[0]), to_nchw(noise[0]), steps).detach().numpy()
+    fwd = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, marigold.schedule_for(model, steps)))
+    depth, rel, _ = fwd(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))
+    err = float(np.abs(np.asarray(depth[0]) - want).max() / np.abs(want).max())
+    print(f"marigold-dc tiny 40x32, {steps} step(s), {members} member(s): max|depth err|/max depth = {err:.2e}")
+    assert err <= 1e-4 and rel.shape == (1, members, 32, 40)
+    if steps == 1:  # the guidance does work: without its updates the map is another one
+        still = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, marigold.schedule_for(model, 1),
+                                                                  lr_latent=0.0, lr_affine=0.0))
+        unguided = still(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))[0]
+        assert float(np.abs(np.asarray(unguided[0]) - want).max() / np.abs(want).max()) > 1e-3
