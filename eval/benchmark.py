@@ -40,7 +40,7 @@ class EvalRequest:
 
     data: Path  # a folder written by eval.prepare
     out: Path  # the results folder
-    method: str = "ssd"  # ssd | e2e-ls | interpolation
+    method: str = "ssd"  # ssd | e2e-ls | marigold-ls | marigold-dc | interpolation
     checkpoint: Path | None = None
     processing_resolution: int | None = None  # None: the protocol's
     settings: tuple[str, ...] = (STORED,)  # "stored" and/or point counts as strings
@@ -48,7 +48,7 @@ class EvalRequest:
     dtype: str = "float32"
     name: str | None = None
     progress: bool = True
-    sampling: tuple[int, int, int] | None = None  # marigold-ls: (steps, ensemble, seed)
+    sampling: tuple[int, int, int] | None = None  # marigold-ls/-dc: (steps, ensemble, seed)
 
 
 @dataclasses.dataclass

@@ -19,7 +19,7 @@ class Interpolation:
 class SSD:
     """Marigold-SSD from an inference checkpoint (``python -m convert`` or ``train.run``'s export);
     ``method="e2e-ls"``: its single-step baseline, the plain VAE decoder + least squares (a freshly
-    converted Marigold-E2E checkpoint only); ``method="marigold-ls"``: Marigold + LS with
+    converted Marigold-E2E checkpoint only); ``method="marigold-ls"`` / ``"marigold-dc"``: Marigold + LS / Marigold-DC with
     ``sampling = (steps, ensemble, seed)``. ``processing_hw``: an explicit (H, W) processing size."""
 
     def __init__(self, checkpoint: str | Path, dtype: str = "float32", processing_resolution: int = 768,

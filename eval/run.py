@@ -49,14 +49,15 @@ def parse_points(text: str | None) -> list[str]:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m eval.run", description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, type=Path, help="a folder written by python -m eval.prepare")
-    ap.add_argument("--checkpoint", type=Path, help="an inference checkpoint (for ssd and e2e-ls)")
-    ap.add_argument("--method", choices=["ssd", "e2e-ls", "marigold-ls", "interpolation"], default="ssd",
+    ap.add_argument("--checkpoint", type=Path, help="an inference checkpoint (every method but interpolation)")
+    ap.add_argument("--method", choices=["ssd", "e2e-ls", "marigold-ls", "marigold-dc", "interpolation"], default="ssd",
                     help="ssd: Marigold-SSD; e2e-ls: Marigold-E2E + least squares (the plain VAE decoder of a "
                          "freshly converted checkpoint); marigold-ls: Marigold + least squares (multi-step DDIM, a "
-                         "converted Marigold checkpoint); interpolation: barycentric, no checkpoint (default: %(default)s)")
-    ap.add_argument("--steps", type=int, default=50, help="marigold-ls: DDIM steps (default: %(default)s)")
-    ap.add_argument("--ensemble", type=int, default=1, help="marigold-ls: ensemble members (default: %(default)s)")
-    ap.add_argument("--seed", type=int, default=2024, help="marigold-ls: the seed of the members' x_T (default: %(default)s)")
+                         "converted Marigold checkpoint); marigold-dc: Marigold-DC (the same checkpoint); "
+                         "interpolation: barycentric, no checkpoint (default: %(default)s)")
+    ap.add_argument("--steps", type=int, default=50, help="marigold-ls/-dc: DDIM steps (default: %(default)s)")
+    ap.add_argument("--ensemble", type=int, default=1, help="marigold-ls/-dc: ensemble members (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=2024, help="marigold-ls/-dc: the seed of the members' x_T (default: %(default)s)")
     ap.add_argument("--out", required=True, type=Path, help="results folder (rerun the same command to resume)")
     ap.add_argument("--processing-resolution", type=int,
                     help="longer side in pixels, 0 = native (default: the protocol's, in the folder's meta.json)")
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
             ap.error("--method interpolation takes no --checkpoint")
     elif args.checkpoint is None:
         ap.error(f"--method {args.method} needs --checkpoint")
-    sampling = (args.steps, args.ensemble, args.seed) if args.method == "marigold-ls" else None
+    sampling = (args.steps, args.ensemble, args.seed) if args.method.startswith("marigold-") else None
     req = EvalRequest(args.data, args.out, args.method, args.checkpoint, args.processing_resolution,
                       tuple(parse_points(args.num_points)), args.limit, args.dtype, args.name, not args.no_progress,
                       sampling)

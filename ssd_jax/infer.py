@@ -2,7 +2,7 @@
 
     python -m ssd_jax.infer --checkpoint CKPT --image IMG.png --sparse SPARSE.npy --out DEPTH.npy
         [--processing-resolution N] [--vis DEPTH.png] [--dtype float32|bfloat16]
-        [--method ssd|e2e-ls|marigold-ls [--steps N] [--ensemble E] [--seed S]]
+        [--method ssd|e2e-ls|marigold-ls|marigold-dc [--steps N] [--ensemble E] [--seed S]]
 
 Folder mode: ``--image DIR --sparse DIR --out DIR [--vis DIR]`` pairs ``DIR/name.png`` (or
 .jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and ``VIS/name.png``); a sample
@@ -27,7 +27,7 @@ from .runtime import cpu_process
 from .runtime.cli_logging import setup_logging
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-METHODS = ("ssd", "e2e-ls", "marigold-ls")  # ssd_jax.pipeline.ALL_METHODS (not imported here: --help stays fast)
+METHODS = ("ssd", "e2e-ls", "marigold-ls", "marigold-dc")  # ssd_jax.pipeline.ALL_METHODS (not imported here: --help stays fast)
 
 
 class UsageError(Exception):
@@ -122,11 +122,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="ssd: Marigold-SSD (default); e2e-ls: the plain VAE decoder without the condition, then "
                         "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint); "
                         "marigold-ls: Marigold's multi-step DDIM sampling, then least squares (Marigold + LS; a "
-                        "converted Marigold checkpoint)")
-    p.add_argument("--steps", type=int, default=50, help="marigold-ls: DDIM steps (default: %(default)s, the paper's)")
+                        "converted Marigold checkpoint); marigold-dc: Marigold-DC's guided sampling (the same)")
+    p.add_argument("--steps", type=int, default=50, help="marigold-ls/-dc: DDIM steps (default: %(default)s, the papers')")
     p.add_argument("--ensemble", type=int, default=1,
-                   help="marigold-ls: ensemble members, combined by their median (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=2024, help="marigold-ls: the seed of the members' x_T (default: %(default)s)")
+                   help="marigold-ls/-dc: ensemble members, combined by their median (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2024, help="marigold-ls/-dc: the seed of the members' x_T (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace existing outputs (never an input)")
     p.add_argument("--skip-existing", action="store_true",
                    help="folder mode: leave out the samples whose outputs exist (to continue a run)")

@@ -1,4 +1,4 @@
-"""Marigold's multi-step baseline on the same networks: Marigold + LS (the paper's Table 2 row).
+"""Marigold's multi-step baselines on the same networks: Marigold + LS and Marigold-DC (Table 2).
 
 Marigold (the paper's Sec. 3) samples the depth latent from ``x_T ~ N(0, I)`` with DDIM, the UNet
 seeing ``concat(E(rgb) * s, x_t)`` and the empty-prompt embedding at each timestep, and decodes
@@ -15,6 +15,7 @@ so a jitted forward is compiled once per (shape, steps).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 
 import jax
@@ -27,8 +28,13 @@ from .sampling.ddim import DDIMSchedule, ddim_schedule, ddim_step, x0_and_eps
 DEFAULT_STEPS = 50  # the paper's Sec. 3: "DDIM sampler for 50 denoising steps"
 
 
-def schedule_for(model: SSDModel, steps: int) -> DDIMSchedule:
-    return ddim_schedule(model.config.scheduler, steps)
+def schedule_for(model: SSDModel, steps: int, method: str = "marigold-ls") -> DDIMSchedule:
+    """The checkpoint's DDIM schedule for ``steps``; Marigold-DC replaces its spacing by ``trailing``
+    (``DDIMScheduler.from_config(..., timestep_spacing="trailing")`` in its code)."""
+    config = model.config.scheduler
+    if method == "marigold-dc":
+        config = dataclasses.replace(config, timestep_spacing="trailing")
+    return ddim_schedule(config, steps)
 
 
 def latent_size(model: SSDModel, hw: tuple[int, int]) -> tuple[int, int]:

@@ -153,13 +153,14 @@ class Prediction:
     scale_shift_degenerate: bool
 
 
-ALL_METHODS = (*METHODS, "marigold-ls")
-PLAIN_DECODER_METHODS = ("e2e-ls", "marigold-ls")  # need D itself: a freshly converted checkpoint
+MULTISTEP = {"marigold-ls": marigold.predict_ls, "marigold-dc": marigold.predict_dc}
+ALL_METHODS = (*METHODS, *MULTISTEP)
+PLAIN_DECODER_METHODS = ("e2e-ls", *MULTISTEP)  # need D itself: a freshly converted checkpoint
 
 
 @dataclasses.dataclass(frozen=True)
 class Sampling:
-    """Multi-step settings (``marigold-ls``): DDIM steps, ensemble members, the seed of their x_T."""
+    """Multi-step settings (``marigold-ls``, ``marigold-dc``): DDIM steps, ensemble members, the seed of their x_T."""
 
     steps: int = marigold.DEFAULT_STEPS
     ensemble: int = 1
@@ -178,7 +179,8 @@ class Pipeline:
     ``method``: ``"ssd"`` (Marigold-SSD), ``"e2e-ls"`` (the plain VAE decoder without the
     condition, then the least-squares fit: Marigold-E2E + LS on a freshly converted checkpoint) or
     ``"marigold-ls"`` (Marigold's multi-step DDIM sampling, ``sampling``, then the fit per member
-    and their median: Marigold + LS on a converted Marigold checkpoint, :mod:`ssd_jax.marigold`).
+    and their median: Marigold + LS on a converted Marigold checkpoint, :mod:`ssd_jax.marigold`) or
+    ``"marigold-dc"`` (Marigold-DC's guided sampling from the same checkpoint).
     """
 
     def __init__(self, params: Mapping, config: SSDConfig, dtype: Any = jnp.float32,
@@ -192,9 +194,9 @@ class Pipeline:
         self.processing_resolution = processing_resolution
         self.method = method
         self.sampling = sampling or Sampling()
-        if method == "marigold-ls":
-            schedule = marigold.schedule_for(self.model, self.sampling.steps)
-            self._predict = jax.jit(lambda params, rgb, noise, sparse, valid, crop: marigold.predict_ls(
+        if method in MULTISTEP:
+            schedule, run = marigold.schedule_for(self.model, self.sampling.steps, method), MULTISTEP[method]
+            self._predict = jax.jit(lambda params, rgb, noise, sparse, valid, crop: run(
                 self.model, params, rgb, noise, sparse, valid, schedule, crop), static_argnames=("crop",))
         else:
             self._predict = jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))
@@ -248,7 +250,7 @@ class Pipeline:
         psize = (padded(size[0]), padded(size[1]))
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
         rgb_proc = resize_and_pad(jnp.asarray(rgb[None]), size, psize)
-        if self.method == "marigold-ls":
+        if self.method in MULTISTEP:
             s = self.sampling
             noise = jax.random.normal(jax.random.PRNGKey(s.seed), (1, s.ensemble, *marigold.latent_size(self.model, psize),
                                                                   self.model.config.vae.latent_channels))

@@ -85,6 +85,11 @@ def test_infer_e2e_ls_needs_the_plain_decoder(setup, tmp_path, capsys):
     assert "sampling steps must be in [1, 1000], got 5000" in capsys.readouterr().err
     assert infer_main([*mls, "--checkpoint", str(d / "ckpt"), "--out", str(tmp_path / "bad.npy")]) == 2
     assert "so marigold-ls cannot run from it; convert the Marigold folder itself" in capsys.readouterr().err
+    # Marigold-DC from the same folder: the guided loop, end to end.
+    assert infer_main(["--checkpoint", str(tmp_path / "e2e_ckpt"), *args, "--method", "marigold-dc", "--steps", "2",
+                       "--out", str(tmp_path / "dc.npy")]) == 0
+    dc = np.load(tmp_path / "dc.npy")
+    assert dc.shape == (30, 45) and np.all(np.isfinite(dc)) and np.abs(dc - a).max() > 1e-4
 
 
 def test_embedding_is_the_padded_77_token_clip_output(setup):
