@@ -47,7 +47,12 @@ def load_conditional_decoder(folder: Path, vae_config: VAEConfig) -> tuple[dict,
     channels = raw.get("condition_channels", LEGACY_CONDITION_CHANNELS)
     if channels not in (3, 4):
         raise CheckpointFormatError(f"{folder}/config.json: condition_channels must be 3 or 4, got {channels!r}")
-    dc_vae = VAEConfig.from_diffusers(raw["vae"])
+    if not isinstance(raw.get("vae"), dict):
+        raise CheckpointFormatError(f"{folder}/config.json has no 'vae' object (the AutoencoderKL config D_C is built from)")
+    try:
+        dc_vae = VAEConfig.from_diffusers(raw["vae"])
+    except ConfigError as e:
+        raise CheckpointFormatError(f"{folder}/config.json: its 'vae': {e}") from None
     if dc_vae.block_out_channels != vae_config.block_out_channels or dc_vae.latent_channels != vae_config.latent_channels:
         raise CheckpointFormatError(f"{folder}: conditional decoder built for VAE widths {dc_vae.block_out_channels}, "
                                     f"the pipeline's VAE has {vae_config.block_out_channels}")

@@ -69,6 +69,15 @@ def _typed(cls, kwargs: Mapping[str, Any], what: str):
     return cls(**kwargs)
 
 
+def _check_positive(config, names: tuple[str, ...], what: str) -> None:
+    """Every int in these fields (an int or a tuple of them) is >= 1: a 0 would divide by zero later."""
+    for name in names:
+        value = getattr(config, name)
+        for v in (value if isinstance(value, (tuple, list)) else (value,)):
+            if isinstance(v, int) and not isinstance(v, bool) and v < 1:
+                raise ConfigError(f"{what} config option {name}={value!r}: every value must be >= 1")
+
+
 def _is_a(value: Any, annotation: str) -> bool:
     """Whether a JSON value fits a field annotation of this module (``int``, ``float``, ``str``,
     ``bool``, ``tuple[X, ...]``, ``tuple[X, Y]``, ``A | B``; ``Any`` and others: anything)."""
@@ -128,6 +137,8 @@ class VAEConfig:
     }
 
     def __post_init__(self):
+        _check_positive(self, ("in_channels", "out_channels", "block_out_channels", "layers_per_block", "latent_channels",
+                               "norm_num_groups"), "VAE")
         n = len(self.block_out_channels)
         if any(t != "DownEncoderBlock2D" for t in self.down_block_types):
             raise ConfigError(f"VAE down_block_types {self.down_block_types} not implemented (only DownEncoderBlock2D)")
@@ -213,6 +224,9 @@ class UNetConfig:
     }
 
     def __post_init__(self):
+        _check_positive(self, ("in_channels", "out_channels", "block_out_channels", "layers_per_block", "norm_num_groups",
+                               "cross_attention_dim", "transformer_layers_per_block", "attention_head_dim",
+                               "conv_in_kernel", "conv_out_kernel"), "UNet")
         n = len(self.block_out_channels)
         if len(self.down_block_types) != n or len(self.up_block_types) != n:
             raise ConfigError("UNet down/up_block_types must have one entry per block_out_channels")

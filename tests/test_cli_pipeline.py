@@ -433,6 +433,11 @@ def test_converter_names_every_bad_file(tmp_path, capsys):
                            "scheduler_config.json holds a JSON list"),
         "scheduler type": (variant("stype", lambda d: (d / "scheduler" / "scheduler_config.json").write_text(
             json.dumps({"beta_start": "small"}))), "scheduler config option beta_start='small' is not a float"),
+        "scheduler too short": (variant("short", lambda d: (d / "scheduler" / "scheduler_config.json").write_text(
+            json.dumps({"num_train_timesteps": 500}))), "timestep 999 is outside the scheduler's [0, 500)"),
+        "zero groups": (variant("zero", lambda d: (d / "vae" / "config.json").write_text(json.dumps(
+            {**json.loads((src / "vae" / "config.json").read_text()), "norm_num_groups": 0}))),
+            "norm_num_groups=0: every value must be >= 1"),
     }
     for name, (folder, message) in cases.items():
         code, err = convert(folder)

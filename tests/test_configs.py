@@ -52,6 +52,15 @@ def test_unknown_keys_and_classes_refused():
         config_from_dict(dict(rc.MARIGOLD_UNET, down_block_types=["SimpleCrossAttnDownBlock2D"] * 4))
 
 
+def test_impossible_sizes_are_named_not_a_division_by_zero():
+    for raw, key in ((dict(rc.SD2_VAE, norm_num_groups=0), "norm_num_groups=0"),
+                     (dict(rc.SD2_VAE, block_out_channels=[128, 0]), "block_out_channels="),
+                     (dict(rc.MARIGOLD_UNET, attention_head_dim=0), "attention_head_dim=0"),
+                     (dict(rc.MARIGOLD_UNET, layers_per_block=-1), "layers_per_block=-1")):
+        with pytest.raises(ConfigError, match=f"{key}.*every value must be >= 1"):
+            config_from_dict(raw)
+
+
 def test_configs_are_frozen():
     cfg = config_from_dict(rc.SD2_VAE)
     with pytest.raises(dataclasses.FrozenInstanceError):
