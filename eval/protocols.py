@@ -50,6 +50,21 @@ class Protocol:
     eval_crop: tuple[int, int, int, int] | None = None  # then cropped: top, left, height, width
     description: str = ""
 
+    def __post_init__(self):
+        def ints(value, n, low):
+            return (isinstance(value, tuple) and len(value) == n
+                    and all(isinstance(v, int) and not isinstance(v, bool) and v >= low for v in value))
+
+        checks = {"name": isinstance(self.name, str), "description": isinstance(self.description, str),
+                  "processing_resolution": isinstance(self.processing_resolution, int)
+                  and not isinstance(self.processing_resolution, bool) and self.processing_resolution >= 0,
+                  "processing_size": self.processing_size is None or ints(self.processing_size, 2, 1),
+                  "eval_resize": self.eval_resize is None or ints(self.eval_resize, 2, 1),
+                  "eval_crop": self.eval_crop is None or (ints(self.eval_crop, 4, 0) and min(self.eval_crop[2:]) >= 1)}
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ProtocolError(f"protocol {bad[0]}={getattr(self, bad[0])!r} is not valid")
+
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
@@ -59,8 +74,10 @@ class Protocol:
         were recorded: Marigold-DC's, at their ``processing_resolution``."""
         raw = meta.get("protocol")
         if raw is None:
-            return cls("marigold-dc", int(meta.get("processing_resolution", 768)),
-                       description="prepared before protocols were recorded (Marigold-DC's)")
+            resolution = meta.get("processing_resolution", 768)
+            if not isinstance(resolution, int) or isinstance(resolution, bool):
+                raise ProtocolError(f"meta.json 'processing_resolution' must be an integer, got {resolution!r}")
+            return cls("marigold-dc", resolution, description="prepared before protocols were recorded (Marigold-DC's)")
         if not isinstance(raw, Mapping):
             raise ProtocolError(f"meta.json 'protocol' must be an object, got {type(raw).__name__}")
         fields = {f.name for f in dataclasses.fields(cls)}
@@ -68,8 +85,10 @@ class Protocol:
         if unknown:
             raise ProtocolError(f"meta.json 'protocol' has unknown keys {unknown}")
         try:
-            return cls(**{k: (tuple(int(x) for x in v) if isinstance(v, list) else v) for k, v in raw.items()})
-        except (TypeError, ValueError) as e:
+            return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in raw.items()})
+        except ProtocolError as e:
+            raise ProtocolError(f"meta.json 'protocol': {e}") from None
+        except TypeError as e:
             raise ProtocolError(f"meta.json 'protocol' is not valid: {e}") from None
 
     def gt_size(self, image_hw: tuple[int, int]) -> tuple[int, int]:

@@ -184,6 +184,13 @@ def test_eval_run_records_images_without_gt_and_bad_input(setup, tmp_path, capsy
     (garbage / "meta.json").write_bytes(b"\x00\xff binary")
     assert run_main(["--data", str(garbage), "--method", "interpolation", "--out", str(tmp_path / "g")]) == 2
     assert f"{garbage / 'meta.json'} is not valid JSON" in capsys.readouterr().err
+    meta = json.loads((setup / "data" / "meta.json").read_text())
+    for edit, message in (({"protocol": {**meta["protocol"], "eval_crop": [0, 0, "all"]}}, "protocol eval_crop="),
+                          ({"protocol": None, "processing_resolution": "high"}, "'processing_resolution' must be an integer")):
+        (garbage / "meta.json").write_text(json.dumps({k: v for k, v in {**meta, **edit}.items() if v is not None}))
+        assert run_main(["--data", str(garbage), "--method", "interpolation", "--out", str(tmp_path / "g")]) == 2
+        err = capsys.readouterr().err
+        assert f"{garbage / 'meta.json'}: " in err and message in err and "Traceback" not in err
     (out / "run.json").write_text("[1, 2")
     assert run_main(args) == 2 and f"{out / 'run.json'} is not valid JSON" in capsys.readouterr().err
     fresh = tmp_path / "fresh"
