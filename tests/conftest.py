@@ -29,9 +29,22 @@ def _torch_threads():
 
 @pytest.fixture(autouse=True, scope="session")
 def _compile_cache(tmp_path_factory):
-    """CLIs run by the tests share one persistent compilation cache, private to this session."""
-    os.environ["SSD_JAX_COMPILE_CACHE"] = str(tmp_path_factory.mktemp("xla_cache"))
+    """CLIs run by the tests share one persistent compilation cache, private to this session (and
+    shared by its pytest-xdist workers: JAX writes each entry whole)."""
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    cache = root / "xla_cache"
+    cache.mkdir(exist_ok=True)
+    os.environ["SSD_JAX_COMPILE_CACHE"] = str(cache)
     yield
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``-n 2 --dist loadgroup``), the full-size tests run one after another on
+    one worker: two full-size models at once would not fit in this machine's memory."""
+    for item in items:
+        if item.get_closest_marker("slow"):
+            item.add_marker(pytest.mark.xdist_group("full-size"))
 
 
 @pytest.fixture

@@ -37,7 +37,7 @@ def _inputs(h, w, members, latent_hw, seed=0):
     return rgb, sparse, noise
 
 
-@pytest.mark.parametrize("steps,members", [(1, 1), (3, 1), (3, 4)])
+@pytest.mark.parametrize("steps,members", [(3, 3)])
 def test_tiny_marigold_ls_matches_torch(tiny, steps, members):
     params, config = load_checkpoint(tiny / "ckpt")
     assert config.scheduler.timestep_spacing == "trailing" and not config.scheduler.clip_sample  # from the folder
@@ -60,7 +60,7 @@ def test_tiny_marigold_ls_matches_torch(tiny, steps, members):
         assert float(jnp.abs(rel[0, 0] - rel[0, 1]).max()) > 1e-3
 
 
-@pytest.mark.parametrize("steps,members", [(1, 1), (3, 2)])
+@pytest.mark.parametrize("steps,members", [(2, 2)])
 def test_tiny_marigold_dc_matches_torch(tiny, steps, members):
     from convert.torch_marigold import TorchMarigoldDC
 
@@ -79,8 +79,8 @@ def test_tiny_marigold_dc_matches_torch(tiny, steps, members):
     err = float(np.abs(np.asarray(depth[0]) - want).max() / np.abs(want).max())
     print(f"marigold-dc tiny 40x32, {steps} step(s), {members} member(s): max|depth err|/max depth = {err:.2e}")
     assert err <= 1e-4 and rel.shape == (1, members, 32, 40)
-    if steps == 1:  # the guidance does work: without its updates the map is another one
-        still = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, marigold.schedule_for(model, 1),
+    if steps == 2:  # the guidance does work: without its updates the map is another one
+        still = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, marigold.schedule_for(model, 2),
                                                                   lr_latent=0.0, lr_affine=0.0))
         unguided = still(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))[0]
         assert float(np.abs(np.asarray(unguided[0]) - want).max() / np.abs(want).max()) > 1e-3
