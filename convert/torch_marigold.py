@@ -1,8 +1,9 @@
-"""torch reference of Marigold + LS: diffusers' UNet, VAE and DDIMScheduler, torch.linalg.lstsq.
+"""torch references of Marigold + LS and Marigold-DC: diffusers' UNet, VAE and DDIMScheduler.
 
-Written from the algorithm (Marigold's DDIM sampling from a given x_T, the plain decoder, a
-least-squares fit per member, the pixel-wise median), independent of the JAX code, for parity
-tests and timing. Inputs NCHW; ``rgb`` in [-1, 1]; ``sparse`` metres with 0 = missing.
+Written from the algorithms (Marigold's DDIM sampling from a given x_T, the plain decoder, a
+least-squares fit per member, the pixel-wise median; Marigold-DC's guided loop with torch's
+Adam), independent of the JAX code, for parity tests and timing. Inputs NCHW; ``rgb`` in [-1, 1];
+``sparse`` metres with 0 = missing.
 """
 
 from __future__ import annotations

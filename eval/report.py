@@ -54,6 +54,8 @@ def reproduction_table(summaries: list[dict], paper: dict, rows: dict[str, str] 
         if STORED not in s["settings"]:
             continue
         key = rows.get(s["method"], s.get("algorithm") or ("interpolation" if s["method"] == "interpolation" else "ssd"))
+        if key == "marigold-dc" and (s.get("sampling") or {}).get("ensemble", 1) > 1:
+            key = "marigold-dc-ensemble"
         entry = by_method.setdefault(s["method"], {"key": key, "cells": {}})
         protocol = (s.get("protocol") or {}).get("name", "marigold-dc")
         entry["cells"][s["dataset"]] = (s["settings"][STORED], protocol)

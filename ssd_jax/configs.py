@@ -307,6 +307,9 @@ def load_config(path: str | Path) -> VAEConfig | UNetConfig:
 
 PREDICTION_TYPES = ("v_prediction", "epsilon", "sample")
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
+# The options multi-step sampling reads; a checkpoint written before they were kept lacks them.
+SAMPLING_OPTIONS = ("timestep_spacing", "steps_offset", "set_alpha_to_one", "clip_sample", "clip_sample_range",
+                    "thresholding")
 # Keys of other schedulers (or of thresholding, which is refused), read and not used.
 _SAMPLING_ONLY = frozenset({
     "_class_name", "_diffusers_version", "_use_default_values",

@@ -88,8 +88,7 @@ def predict_ls(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Arra
 # --------------------------------------------------------------------------------------------
 # Marigold-DC (Viola et al.): the same DDIM loop, steered at each step by the sparse points.
 
-DC_STEPS = 50  # Marigold-DC's default (DDIM with "trailing" spacing, its scheduler override)
-DC_LR_LATENT, DC_LR_AFFINE = 0.05, 0.005
+DC_LR_LATENT, DC_LR_AFFINE = 0.05, 0.005  # Marigold-DC's Adam learning rates (its default: 50 steps, trailing)
 
 
 def predict_dc(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Array, sparse: jax.Array,
@@ -158,8 +157,9 @@ def predict_dc(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Arra
 
     carry = (x, ones, ones, opt_latent.init(x), opt_affine.init((ones, ones)))
     x, scale, shift, _, _ = jax.lax.fori_loop(0, len(schedule), step, carry)
-    members = metric(x, scale, shift)
+    unit = unit_depth(x)
+    members = (scale ** 2 * span)[:, None, None] * unit + (shift ** 2 * lower)[:, None, None]
     members = members.reshape((b, e) + members.shape[1:])
     median = jnp.sort(members, axis=1)[:, (e - 1) // 2]
-    unit = unit_depth(x) * 2.0 - 1.0
-    return median, unit.reshape((b, e) + unit.shape[1:]), jnp.zeros((b,), bool)
+    rel = unit * 2.0 - 1.0
+    return median, rel.reshape((b, e) + rel.shape[1:]), jnp.zeros((b,), bool)

@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import marigold
-from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint
-from .configs import SSDConfig
+from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint, read_meta
+from .configs import SAMPLING_OPTIONS, SSDConfig
 from .model import METHODS, SSDModel
 from .runtime.memory import free_bytes, needed_bytes
 from .runtime.reading import pil_to_rgb, read_npy, read_rgb
@@ -222,6 +222,10 @@ class Pipeline:
         """``method="e2e-ls"`` needs a checkpoint whose D_C decoder is still the VAE's (``python -m
         convert`` of a Marigold-E2E folder): a fine-tuned SSD checkpoint raises ``CheckpointError``."""
         params, config = load_checkpoint(path)
+        if method in MULTISTEP and not set(SAMPLING_OPTIONS) <= set(read_meta(path)["config"]["scheduler"]):
+            raise CheckpointError(
+                f"{path} was converted before ssd-jax kept the scheduler's sampling options (timestep_spacing, "
+                f"steps_offset, ...), which {method} needs: convert the Marigold folder again")
         if method in PLAIN_DECODER_METHODS and not decoder_is_vae(path, params):
             source = "Marigold-E2E" if method == "e2e-ls" else "Marigold"
             raise CheckpointError(

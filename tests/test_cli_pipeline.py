@@ -90,6 +90,13 @@ def test_infer_e2e_ls_needs_the_plain_decoder(setup, tmp_path, capsys):
                        "--out", str(tmp_path / "dc.npy")]) == 0
     dc = np.load(tmp_path / "dc.npy")
     assert dc.shape == (30, 45) and np.all(np.isfinite(dc)) and np.abs(dc - a).max() > 1e-4
+    # A checkpoint converted before the sampling options were kept: the multi-step methods refuse it.
+    meta_file = tmp_path / "e2e_ckpt" / "meta" / "metadata"
+    meta = json.loads(meta_file.read_text())
+    meta["config"]["scheduler"] = {k: v for k, v in meta["config"]["scheduler"].items() if k != "timestep_spacing"}
+    meta_file.write_text(json.dumps(meta))
+    assert infer_main([*mls, "--out", str(tmp_path / "old.npy")]) == 2
+    assert "was converted before ssd-jax kept the scheduler's sampling options" in capsys.readouterr().err
 
 
 def test_embedding_is_the_padded_77_token_clip_output(setup):

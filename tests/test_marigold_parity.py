@@ -1,6 +1,8 @@
 """Marigold + LS (multi-step DDIM, the plain decoder, lstsq per member, median) against the torch
 reference on the same weights: max |depth error| / max depth."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,10 +43,14 @@ def _inputs(h, w, members, latent_hw, seed=0):
 def test_tiny_marigold_ls_matches_torch(tiny, steps, members):
     params, config = load_checkpoint(tiny / "ckpt")
     assert config.scheduler.timestep_spacing == "trailing" and not config.scheduler.clip_sample  # from the folder
+    # Marigold v1-0's own spacing: leading, steps_offset 1 (the folder's trailing is Marigold-DC's).
+    config = dataclasses.replace(config, scheduler=dataclasses.replace(config.scheduler, timestep_spacing="leading",
+                                                                       steps_offset=1))
+    scheduler = DDIMScheduler.from_pretrained(tiny / "src" / "scheduler")
+    scheduler = DDIMScheduler.from_config(scheduler.config, timestep_spacing="leading", steps_offset=1)
     ref = TorchMarigoldLS(TorchVAE.from_pretrained(tiny / "src" / "vae").eval(),
                           TorchUNet.from_pretrained(tiny / "src" / "unet").eval(),
-                          torch.from_numpy(np.asarray(params["text_embedding"])),
-                          DDIMScheduler.from_pretrained(tiny / "src" / "scheduler")).eval()
+                          torch.from_numpy(np.asarray(params["text_embedding"])), scheduler).eval()
     model = SSDModel(config)
     rgb, sparse, noise = _inputs(32, 40, members, marigold.latent_size(model, (32, 40)))
     with torch.no_grad():
@@ -65,22 +71,27 @@ def test_tiny_marigold_dc_matches_torch(tiny, steps, members):
     from convert.torch_marigold import TorchMarigoldDC
 
     params, config = load_checkpoint(tiny / "ckpt")
+    # A leading-spacing checkpoint: Marigold-DC replaces the spacing by trailing, on both sides.
+    config = dataclasses.replace(config, scheduler=dataclasses.replace(config.scheduler, timestep_spacing="leading"))
+    scheduler = DDIMScheduler.from_pretrained(tiny / "src" / "scheduler")
     ref = TorchMarigoldDC(TorchVAE.from_pretrained(tiny / "src" / "vae").eval(),
                           TorchUNet.from_pretrained(tiny / "src" / "unet").eval(),
                           torch.from_numpy(np.asarray(params["text_embedding"])),
-                          DDIMScheduler.from_pretrained(tiny / "src" / "scheduler")).eval()
+                          DDIMScheduler.from_config(scheduler.config, timestep_spacing="trailing")).eval()
     for p in ref.parameters():
         p.requires_grad_(False)
     model = SSDModel(config)
     rgb, sparse, noise = _inputs(32, 40, members, marigold.latent_size(model, (32, 40)))
     want = ref(to_nchw(rgb), torch.from_numpy(sparse[0]), to_nchw(noise[0]), steps).detach().numpy()
-    fwd = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, marigold.schedule_for(model, steps)))
+    schedule = marigold.schedule_for(model, steps, "marigold-dc")
+    assert schedule.timesteps[0] == 999  # trailing (leading would start at 500 for 2 steps)
+    fwd = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule))
     depth, rel, _ = fwd(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))
     err = float(np.abs(np.asarray(depth[0]) - want).max() / np.abs(want).max())
     print(f"marigold-dc tiny 40x32, {steps} step(s), {members} member(s): max|depth err|/max depth = {err:.2e}")
     assert err <= 1e-4 and rel.shape == (1, members, 32, 40)
     if steps == 2:  # the guidance does work: without its updates the map is another one
-        still = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, marigold.schedule_for(model, 2),
+        still = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule,
                                                                   lr_latent=0.0, lr_affine=0.0))
         unguided = still(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))[0]
         assert float(np.abs(np.asarray(unguided[0]) - want).max() / np.abs(want).max()) > 1e-3

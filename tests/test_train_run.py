@@ -241,16 +241,22 @@ def test_data_parallel_step_equals_single_device(tmp_path):
         assert r["noise_fraction"] < 0.5 and r["noise_update_over_lr"] <= 1.1, (name, r)
 
 
-def test_a_signal_before_the_training_steps_is_one_line_too(tmp_path):
-    proc = _run(tmp_path / "w", "steps=400", f"synthetic_dir={tmp_path / 's'}", wait=False)
-    deadline = time.time() + 300
-    first = proc.stdout.readline()  # "devices: ..." is logged by setup, before the first step
-    while "devices:" not in first and proc.poll() is None and time.time() < deadline:
-        first = proc.stdout.readline()
-    proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in out, first + out
-    assert "rerun the same command to resume" in out
+def test_a_signal_before_the_training_steps_is_one_line_too(tmp_path, capsys, monkeypatch):
+    """SIGTERM while the run sets up (here: delivered from inside setup) is one line, exit 143."""
+    import train.loop
+    from train.run import main
+
+    def preempted(cfg, workdir):
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise AssertionError("the signal did not stop the run")
+
+    monkeypatch.setattr(train.loop, "setup", preempted)
+    before = signal.getsignal(signal.SIGTERM)
+    assert main(["--workdir", str(tmp_path / "w"), *SMALL]) == 128 + signal.SIGTERM
+    out = capsys.readouterr()
+    assert "stopped before a checkpoint of the step reached was saved (while setting up" in out.out
+    assert "rerun the same command to resume" in out.out and "Traceback" not in out.out + out.err
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is put back
 
 
 def test_sigterm_saves_the_step_reached_and_says_how_to_resume(tmp_path):
@@ -382,6 +388,8 @@ def test_a_full_disk_is_named_and_the_older_checkpoint_stays(tmp_path, monkeypat
     def full(*args, **kwargs):
         raise RuntimeError("save failed") from OSError(errno.ENOSPC, "No space left on device")
 
+    with pytest.raises(TrainCheckpointError, match="the training state at step 2 holds NaN or inf"):
+        ckpts.save(2, {**state, "w": state["w"] * jnp.nan}, {"pos": 2}, {"config": {}})
     monkeypatch.setattr(ckpts.manager, "save", full)
     with pytest.raises(TrainCheckpointError, match=rf"no space left on device while saving step 2 \(in {tmp_path / 'c'}\)"):
         ckpts.save(2, state, {"pos": 2}, {"config": {}})

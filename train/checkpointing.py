@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import orbax.checkpoint as ocp
 
 from ssd_jax.runtime import hosts
@@ -78,7 +79,12 @@ class TrainCheckpoints:
 
     def save(self, step: int, state: Any, data_state: dict, meta: dict) -> None:
         """Raises :class:`TrainCheckpointError` on a full disk (the older checkpoints stay whole:
-        a step is written to a temporary folder first)."""
+        a step is written to a temporary folder first) and for a state holding NaN or inf (a
+        diverged run: saving it would rotate a good checkpoint out)."""
+        leaves = [x for x in jax.tree_util.tree_leaves(state) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+        if leaves and not bool(jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))):
+            raise TrainCheckpointError(f"the training state at step {step} holds NaN or inf (the run diverged?): not "
+                                       f"saved; the older checkpoints in {self.directory} are kept")
         quiet, absl_log = _HideNoSpace(), logging.getLogger("absl")
         absl_log.addFilter(quiet)
         try:

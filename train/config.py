@@ -81,10 +81,10 @@ class TrainConfig:
                              f"{self.density_min} and {self.density_max}")
         if not 0 <= self.hypersim_fraction <= 1:
             raise ValueError(f"hypersim_fraction must be in [0, 1], got {self.hypersim_fraction}")
-        for name in ("lr_decoder", "lr_unet", "adam_eps", "grad_clip"):
+        for name in ("lr_decoder", "lr_unet", "adam_eps", "grad_clip", "final_lr_ratio"):  # ratio 0: log(0) in the decay
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("weight_decay", "final_lr_ratio"):
+        for name in ("weight_decay",):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("adam_b1", "adam_b2"):

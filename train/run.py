@@ -76,7 +76,14 @@ def _raise_signalled(signum, frame):
 
 
 def main(argv=None) -> int:
-    signal.signal(signal.SIGTERM, _raise_signalled)  # the training loop defers it to a step boundary
+    before = signal.signal(signal.SIGTERM, _raise_signalled)  # the training loop defers it to a step boundary
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose)
@@ -96,8 +103,9 @@ def main(argv=None) -> int:
         print(str(e), flush=True)
         return 128 + e.signum
     except (KeyboardInterrupt, _Signalled) as e:
-        print("stopped outside the training steps (setting up, evaluating or exporting); every checkpoint saved "
-              "is kept: rerun the same command to resume", flush=True)
+        print("stopped before a checkpoint of the step reached was saved (while setting up, evaluating, exporting, "
+              "or at a second Ctrl-C); the checkpoints saved before are kept: rerun the same command to resume",
+              flush=True)
         return 128 + getattr(e, "signum", signal.SIGINT)
     except (TrainCheckpointError, CheckpointError, WorkdirError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
