@@ -21,9 +21,7 @@ from .torch_models import build_diffusers_model, randomize_vectors_
 def write_scheduler(folder: Path) -> None:
     from diffusers import DDIMScheduler
 
-    DDIMScheduler(num_train_timesteps=1000, beta_start=0.00085, beta_end=0.012, beta_schedule="scaled_linear",
-                  prediction_type="v_prediction", clip_sample=False, set_alpha_to_one=False, steps_offset=1,
-                  timestep_spacing="trailing").save_pretrained(folder)
+    DDIMScheduler.from_config(rc.MARIGOLD_SCHEDULER).save_pretrained(folder)
 
 
 def write_tiny_clip(folder: Path, hidden: int, seed: int = 0) -> None:

@@ -42,6 +42,21 @@ MARIGOLD_UNET = {
     "use_linear_projection": True,
 }
 
+# Marigold-E2E's scheduler_config.json (DDIM, v-prediction, trailing); Marigold v1-0 has the same
+# with timestep_spacing "leading". Marigold-DC samples with trailing spacing whatever the folder says.
+MARIGOLD_SCHEDULER = {
+    "_class_name": "DDIMScheduler",
+    "num_train_timesteps": 1000,
+    "beta_start": 0.00085,
+    "beta_end": 0.012,
+    "beta_schedule": "scaled_linear",
+    "prediction_type": "v_prediction",
+    "clip_sample": False,
+    "set_alpha_to_one": False,
+    "steps_offset": 1,
+    "timestep_spacing": "trailing",
+}
+
 TINY_VAE = {
     "_class_name": "AutoencoderKL",
     "block_out_channels": [32, 64, 64],

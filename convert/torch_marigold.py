@@ -8,7 +8,12 @@ Adam), independent of the JAX code, for parity tests and timing. Inputs NCHW; ``
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
+from diffusers import AutoencoderKL, DDIMScheduler
+
+from ssd_jax.configs import SchedulerConfig
 
 
 def lstsq_fit(rel: torch.Tensor, sparse: torch.Tensor) -> torch.Tensor:
@@ -100,3 +105,33 @@ class TorchMarigoldDC(TorchMarigoldLS):
             with torch.no_grad():
                 out.append(self.metric(latent, scale, shift, sparse, lower, span)[0])
         return torch.stack(out).median(dim=0).values
+
+
+def ddim_scheduler(config: SchedulerConfig, method: str = "marigold-ls") -> DDIMScheduler:
+    """diffusers' DDIMScheduler for an ssd-jax scheduler config; Marigold-DC's with trailing spacing."""
+    fields = dataclasses.asdict(config)
+    if method == "marigold-dc":
+        fields["timestep_spacing"] = "trailing"
+    return DDIMScheduler(**fields)
+
+
+def plain_vae(ref) -> AutoencoderKL:
+    """A diffusers VAE with E from a ``TorchSSD``'s VAE and D from its D_C (``decoder``,
+    ``post_quant_conv``): what ``SSDModel.decode_plain`` runs on the same weights (D_C's D is the
+    VAE's own in a fresh conversion; the reference pair's random D_C has a D of its own)."""
+    vae = AutoencoderKL.from_config(ref.vae.config)
+    vae.load_state_dict(ref.vae.state_dict())
+    vae.decoder.load_state_dict(ref.decoder.decoder.state_dict())
+    if ref.decoder.post_quant_conv is not None:
+        vae.post_quant_conv.load_state_dict(ref.decoder.post_quant_conv.state_dict())
+    return vae.eval()
+
+
+def marigold_of(ref, config: SchedulerConfig, method: str) -> TorchMarigoldLS:
+    """``method`` (``marigold-ls`` / ``marigold-dc``) on a ``TorchSSD``'s weights, parameters frozen
+    (Marigold-DC differentiates only its latent, scale and shift)."""
+    cls = TorchMarigoldDC if method == "marigold-dc" else TorchMarigoldLS
+    model = cls(plain_vae(ref), ref.unet, ref.text_embedding[0], ddim_scheduler(config, method)).eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model

@@ -4,6 +4,7 @@
     python -m eval.timing --sizes 640x480,1216x352,768x480 --dtypes float32,bfloat16 --batch-sizes 1,2,4
     python -m eval.timing --train [--train-size 256x256] [--train-unet full|half] [--remat] [--train-alone]
     python -m eval.timing --second-process                  # compile time, cold vs persistent cache
+    python -m eval.timing --methods ssd,marigold-dc [--dc-steps K]   # the paper's runtime table (Table 3)
 
 Both sides hold the same random weights of the full SD2 VAE + Marigold UNet + D_C (no download).
 A measured call is the whole single step on one batch at the processing resolution: E, the UNet,
@@ -19,7 +20,11 @@ Peak memory: device allocator peaks on GPU; on CPU the resident-set growth of th
 the call. ``--train`` times one optimizer step (forward + backward + AdamW update, accumulation 1)
 the same way; with ``--train-alone`` each timed step runs in a fresh process of its own, JAX and
 torch in turns, for models whose two optimizer states do not fit in memory side by side.
-Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
+``--methods ssd,marigold-dc`` adds Marigold-DC (``ssd_jax.marigold.predict_dc``, one jitted loop;
+torch: ``convert.torch_marigold.TorchMarigoldDC``) on the same weights, one image, one member,
+interleaved with SSD, and prints the runtime table: seconds per image of each, Marigold-DC at 50
+steps (projected from ``--dc-steps`` where fewer are timed, marked), DC/SSD, and JAX/torch per
+guided step. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
 malloc settings (``ssd_jax.runtime.host_malloc``) and the YNNPACK fusion flags
 (``ssd_jax.runtime.xla_cpu_flags``), which both workers inherit; ``SSD_JAX_DEFAULT_MALLOC=1`` and
 ``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
@@ -43,6 +48,9 @@ from ssd_jax.sizes import parse_size
 from . import timing_workers
 from .timing_runners import model_configs
 
+METHODS = ("ssd", "marigold-dc")
+DC_FULL_STEPS = 50  # Marigold-DC's default, as the paper timed it
+
 
 def _sizes(text: str) -> list[tuple[int, int]]:
     """'640x480,256x256' (WxH) -> [(H, W), ...]; multiples of 8 (the processing grid)."""
@@ -50,6 +58,14 @@ def _sizes(text: str) -> list[tuple[int, int]]:
         return [parse_size(item, multiple=8) for item in text.split(",")]
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
+
+
+def _methods(text: str) -> list[str]:
+    methods = [m for m in text.split(",") if m]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or not methods:
+        raise SystemExit(f"error: --methods takes {', '.join(METHODS)} (comma-separated), got {text!r}")
+    return methods
 
 
 def interleave(runners: list, warmup: int, repeats: int, cpu: bool) -> None:
@@ -136,6 +152,65 @@ def print_table(rows: list[dict], title: str) -> None:
                           "" if r.get("flops") is None else f"{r['flops'] / r['batch'] / 1e12:.2f}",
                           "" if r.get("flops") is None else f"{r['flops'] / s['median_s'] / 1e12:.3f}",
                           "" if r.get("ratio") is None else f"{r['ratio']:.3f}"]))
+
+
+def runtime_row(size: str, dtype: str, ssd_rows: list[dict] | None, dc_rows: list[dict], steps: int) -> dict:
+    """One row of the runtime table (the paper's Table 3) from one interleaved run: seconds per
+    image of SSD and of Marigold-DC at 50 steps. Where fewer steps were timed, the 50-step time is
+    projected as ``50 / steps`` times the measured run, an upper bound (E and the final D, run once
+    per image, are counted in each step), and marked so."""
+    def pick(rows, prefix):
+        found = [r for r in rows or [] if r["runner"].startswith(prefix)]
+        return min(found, key=lambda r: r["stats"]["median_s"]) if found else None
+
+    row = {"size": size, "dtype": dtype, "dc_steps_timed": steps, "projected": steps != DC_FULL_STEPS}
+    for framework in ("jax", "torch"):
+        ssd, dc = pick(ssd_rows, framework), pick(dc_rows, framework)
+        if dc is None:
+            continue
+        k = DC_FULL_STEPS / steps
+        out = {"dc_runner": dc["runner"], "dc_per_step_median_s": dc["stats"]["median_s"] / steps,
+               "dc_50_median_s": dc["stats"]["median_s"] * k, "dc_50_mean_s": dc["stats"]["mean_s"] * k,
+               "dc_peak_memory_bytes": dc["stats"]["peak_memory_bytes"], "dc_peak_rss_bytes": max(
+                   (x for x in dc["stats"]["peak_rss_bytes"] if x is not None), default=None),
+               "dc_xla_memory_bytes": dc.get("xla_memory_bytes")}
+        if ssd is not None:
+            out.update(ssd_runner=ssd["runner"], ssd_median_s=ssd["stats"]["median_s"] / ssd["batch"],
+                       ssd_mean_s=ssd["stats"]["mean_s"] / ssd["batch"])
+            out["dc_over_ssd"] = out["dc_50_median_s"] / out["ssd_median_s"]
+        row[framework] = out
+    if "jax" in row and "torch" in row:
+        row["jax_over_torch_dc_per_step"] = row["jax"]["dc_per_step_median_s"] / row["torch"]["dc_per_step_median_s"]
+    return row
+
+
+def _s(x):
+    return "" if x is None else (f"{x:.3f}" if x < 10 else f"{x:.1f}")
+
+
+def print_runtime(rows: list[dict]) -> None:
+    """The runtime table: seconds per image, Marigold-DC at 50 steps (projected where marked)."""
+    print("\nruntime, seconds per image (the paper's Table 3, RTX 4090: Marigold-DC 25 s, Marigold-SSD 0.38 s at "
+          "640x480, 66x); Marigold-DC at 50 steps, * = projected from the steps timed (an upper bound)")
+    head = ("size", "dtype", "framework", "SSD mean", "SSD median", "DC s/step", "DC 50 mean", "DC 50 median", "DC/SSD",
+            "DC peak GiB", "JAX/torch DC per step")
+    print(" | ".join(head))
+    print(" | ".join("---" for _ in head))
+    for r in rows:
+        mark = f"*({r['dc_steps_timed']})" if r["projected"] else ""
+        for framework in ("jax", "torch"):
+            if framework not in r:
+                continue
+            f = r[framework]
+            mem = f["dc_xla_memory_bytes"] if framework == "jax" and f["dc_xla_memory_bytes"] else f["dc_peak_memory_bytes"]
+            if mem is None or (framework == "torch" and not mem):
+                mem = f["dc_peak_rss_bytes"]
+            ratio = r.get("jax_over_torch_dc_per_step") if framework == "jax" else None
+            print(" | ".join([r["size"], r["dtype"], framework, _s(f.get("ssd_mean_s")), _s(f.get("ssd_median_s")),
+                              _s(f["dc_per_step_median_s"]), _s(f["dc_50_mean_s"]) + mark,
+                              _s(f["dc_50_median_s"]) + mark,
+                              "" if "dc_over_ssd" not in f else f"{f['dc_over_ssd']:.1f}x", _gb(mem),
+                              "" if ratio is None else f"{ratio:.3f}"]))
 
 
 def _collect(setting: str, batch: int, runners: list, info: dict | None) -> list[dict]:
@@ -251,6 +326,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--torch-layouts", default="nchw,channels_last",
                     help="torch memory formats to time, comma-separated (default: %(default)s)")
     ap.add_argument("--no-torch", action="store_true", help="JAX only")
+    ap.add_argument("--methods", default="ssd",
+                    help="forward: ssd and/or marigold-dc, comma-separated, timed in one interleaved run per setting "
+                         "(marigold-dc: one image, one ensemble member, at batch size 1 only; default: %(default)s)")
+    ap.add_argument("--dc-steps", type=int,
+                    help=f"marigold-dc: guided steps to time (default: {DC_FULL_STEPS} on GPU, 1 on CPU; fewer than "
+                         f"{DC_FULL_STEPS} gives a projected {DC_FULL_STEPS}-step time, marked so)")
     ap.add_argument("--one-process", action="store_true",
                     help="run JAX and torch in this one process instead of a worker process each")
     ap.add_argument("--worker-env", action="append", default=[], metavar="KEY=VALUE",
@@ -291,6 +372,9 @@ def main(argv=None) -> int:
         return 0
 
     env = _env_pairs(args.worker_env)
+    _methods(args.methods)
+    if args.dc_steps is not None and args.dc_steps < 1:
+        raise SystemExit("error: --dc-steps must be >= 1")
     if env and args.one_process:
         raise SystemExit("error: --worker-env needs the worker processes (drop --one-process; set the "
                          "variables before starting Python instead)")
@@ -325,7 +409,9 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     repeats = args.repeats or (20 if gpu else 3)
     layouts = [] if args.no_torch else args.torch_layouts.split(",")
     workers = [jax_worker] if jax_worker is torch_worker else [jax_worker, torch_worker]
-    report = {"machine": machine, "args": {k: str(v) for k, v in vars(args).items()}, "forward": [], "train": []}
+    report = {"machine": machine, "args": {k: str(v) for k, v in vars(args).items()}, "forward": [], "marigold_dc": [],
+              "runtime": [], "train": []}
+    methods = _methods(args.methods)
     machine["matmul_peak_tflops"] = {d: jax_worker.request("matmul_peak", d) / 1e12 for d in dtypes}
     print(f"device: {machine['device']} ({machine['jax_backend']}), {os.cpu_count()} CPUs, {machine['processes']}; "
           "measured matmul peak " + ", ".join(f"{d} {v:.2f} TFLOP/s" for d, v in machine["matmul_peak_tflops"].items()))
@@ -338,18 +424,39 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 
     if not args.no_forward:
         load_models(jax_worker, torch_worker, args.unet, cuda)
+        dc_steps = args.dc_steps or (DC_FULL_STEPS if gpu else 1)
         for (h, w) in sizes:
             for dtype in dtypes:
                 for b in batches:
                     setting = f"{w}x{h} {dtype} b{b}"
-                    jr, info = remote(jax_worker, jax_worker.request("jax_forward", dtype, b, h, w))
-                    runners = [jr] + [remote(torch_worker, torch_worker.request("torch_forward", dtype, b, h, w, lay))[0]
-                                      for lay in layouts]
-                    rows = run(setting, b, runners, info)
-                    report["forward"] += rows
+                    groups = []  # (runners, info) of each method, all timed in one interleaved run
+                    if "ssd" in methods:
+                        jr, info = remote(jax_worker, jax_worker.request("jax_forward", dtype, b, h, w))
+                        groups.append(("ssd", [jr] + [remote(torch_worker, torch_worker.request(
+                            "torch_forward", dtype, b, h, w, lay))[0] for lay in layouts], info))
+                    if "marigold-dc" in methods and b == 1:  # per image, as the paper's Table 3
+                        jr, info = remote(jax_worker, jax_worker.request("jax_marigold_dc", dtype, h, w, dc_steps))
+                        groups.append(("marigold-dc", [jr] + [remote(torch_worker, torch_worker.request(
+                            "torch_marigold_dc", dtype, h, w, lay, dc_steps))[0] for lay in layouts], info))
+                    if not groups:
+                        continue
+                    interleave([r for _, runners, _ in groups for r in runners], args.warmup, repeats, cpu_mode)
+                    for worker in workers:
+                        worker.request("drop_runners")
+                    rows = {}
+                    for method, runners, info in groups:
+                        label = setting if method == "ssd" else f"{setting} marigold-dc {dc_steps} step(s)"
+                        rows[method] = _collect(label, b, runners, info)
+                        report["forward" if method == "ssd" else "marigold_dc"] += rows[method]
+                        print_table(rows[method], f"forward {label} (JAX compile {info['compile_s']:.1f} s, "
+                                                  f"trace {info['trace_lower_s']:.1f} s, XLA memory "
+                                                  f"{_gb(info.get('xla_memory_bytes'))} GiB)")
+                    if "marigold-dc" in rows:
+                        report["runtime"].append(runtime_row(f"{w}x{h}", dtype, rows.get("ssd"), rows["marigold-dc"],
+                                                             dc_steps))
                     args.json.write_text(json.dumps(report, indent=2))  # partial results survive a crash
-                    print_table(rows, f"forward {setting} (JAX compile {info['compile_s']:.1f} s, "
-                                      f"trace {info['trace_lower_s']:.1f} s)")
+        if report["runtime"]:
+            print_runtime(report["runtime"])
         for worker in workers:
             worker.request("drop_models")
 

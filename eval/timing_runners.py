@@ -169,14 +169,15 @@ def forward_inputs(b: int, h: int, w: int, seed: int = 0, density: float = 0.01)
 
 def compile_timed(jitted, direct_fn, *args) -> tuple[object, dict]:
     """Lower and compile ``jitted(*args)``, timing each phase apart, with XLA's FLOPs and memory
-    (``direct_fn``: the un-jitted function with direct convolutions, for the nominal FLOP count)."""
+    (``direct_fn``: the un-jitted function with direct convolutions, for the nominal FLOP count;
+    None: no count)."""
     t0 = time.perf_counter()
     lowered = jitted.lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
     t2 = time.perf_counter()
     return compiled, {"trace_lower_s": t1 - t0, "compile_s": t2 - t1, "executed_flops": _flops(compiled),
-                      "flops": nominal_flops(direct_fn, *args), "xla_memory_bytes": _jax_memory(compiled)}
+                      "flops": nominal_flops(direct_fn, *args) if direct_fn else None, "xla_memory_bytes": _jax_memory(compiled)}
 
 
 def jax_device_peak():
@@ -223,6 +224,72 @@ def torch_forward(ref, dtype: str, b: int, h: int, w: int, layout: str) -> Runne
             torch.cuda.reset_peak_memory_stats()
 
     return Runner(f"torch {dtype} {layout}", call, reset_memory=reset,
+                  device_peak=(torch.cuda.max_memory_allocated if cuda else None), setup=setup)
+
+
+# ------------------------------------------------------------------------------------------ Marigold-DC
+
+
+def dc_scheduler():
+    """Marigold-E2E's scheduler config (Marigold-DC samples it at trailing spacing) for both sides."""
+    from convert import reference_configs as rc
+    from ssd_jax.configs import SchedulerConfig
+
+    return SchedulerConfig.from_diffusers(rc.MARIGOLD_SCHEDULER)
+
+
+def dc_inputs(h: int, w: int, seed: int = 0):
+    """One image's forward inputs and its x_T ``[1, 1, h/8, w/8, 4]`` (one ensemble member)."""
+    rgb, sparse, valid = forward_inputs(1, h, w, seed)
+    noise = np.random.default_rng(seed + 1).standard_normal((1, 1, h // 8, w // 8, 4)).astype(np.float32)
+    return rgb, sparse, valid, noise
+
+
+def jax_marigold_dc(params, config, dtype: str, h: int, w: int, steps: int) -> tuple[Runner, dict]:
+    """Marigold-DC for ``steps`` guided steps on one image, one member: the whole loop jitted."""
+    import jax.numpy as jnp
+
+    from ssd_jax import marigold
+    from ssd_jax.model import SSDModel
+
+    model = SSDModel(dataclasses.replace(config, scheduler=dc_scheduler()), dtype)
+    schedule = marigold.schedule_for(model, steps, "marigold-dc")
+    rgb, sparse, valid, noise = (jnp.asarray(x) for x in dc_inputs(h, w))
+    fn = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule))
+    compiled, info = compile_timed(fn, None, params, rgb, noise, sparse, valid)
+    return Runner(f"jax marigold-dc {dtype}", lambda: jax.block_until_ready(compiled(params, rgb, noise, sparse, valid)),
+                  device_peak=jax_device_peak()), info
+
+
+def torch_marigold_dc(ref, dtype: str, h: int, w: int, layout: str, steps: int) -> Runner:
+    """The torch reference Marigold-DC (``convert.torch_marigold``) on the weights of ``ref``, a
+    ``TorchSSD`` (its D_C's D as the plain decoder, as in JAX)."""
+    import torch
+
+    from convert.torch_marigold import marigold_of
+
+    device = next(ref.parameters()).device
+    dc = marigold_of(ref, dc_scheduler(), "marigold-dc").to(device)
+    rgb, sparse, _, noise = dc_inputs(h, w)
+    rgb_t = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))).to(device)
+    noise_t = torch.from_numpy(np.ascontiguousarray(noise[0].transpose(0, 3, 1, 2))).to(device)
+    if layout == "channels_last":
+        rgb_t, noise_t = (x.contiguous(memory_format=torch.channels_last) for x in (rgb_t, noise_t))
+    sparse_t = torch.from_numpy(sparse[0]).to(device)
+    cuda = device.type == "cuda"
+
+    def setup():
+        dc.to(memory_format=torch.channels_last if layout == "channels_last" else torch.contiguous_format)
+
+    def call():
+        with torch.autocast(device.type, torch.bfloat16, enabled=dtype == "bfloat16"):
+            out = dc(rgb_t, sparse_t, noise_t, steps)
+        if cuda:
+            torch.cuda.synchronize()
+        return out
+
+    return Runner(f"torch marigold-dc {dtype} {layout}", call,
+                  reset_memory=(torch.cuda.reset_peak_memory_stats if cuda else None),
                   device_peak=(torch.cuda.max_memory_allocated if cuda else None), setup=setup)
 
 

@@ -138,6 +138,15 @@ def torch_forward(state: dict, dtype: str, b: int, h: int, w: int, layout: str) 
     return _add(state, tr.torch_forward(state["ref"], dtype, b, h, w, layout)), None
 
 
+def jax_marigold_dc(state: dict, dtype: str, h: int, w: int, steps: int) -> tuple[str, dict]:
+    runner, info = tr.jax_marigold_dc(state["params"], state["config"], dtype, h, w, steps)
+    return _add(state, runner), info
+
+
+def torch_marigold_dc(state: dict, dtype: str, h: int, w: int, layout: str, steps: int) -> tuple[str, None]:
+    return _add(state, tr.torch_marigold_dc(state["ref"], dtype, h, w, layout, steps)), None
+
+
 def jax_train(state: dict, dtype: str, remat: bool, b: int, h: int, w: int, keep_params: bool = True) -> tuple[str, dict]:
     """``keep_params=False``: the train step takes over the loaded params (donated; no copy in memory)."""
     params = state["params"] if keep_params else state.pop("params")
@@ -161,7 +170,8 @@ def drop_runners(state: dict) -> None:
 
 COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak, build_torch, torch_reference,
                                     load_jax, drop_models,
-                                    jax_forward, torch_forward, jax_train, torch_train, once, drop_runners)}
+                                    jax_forward, torch_forward, jax_marigold_dc, torch_marigold_dc, jax_train,
+                                    torch_train, once, drop_runners)}
 
 
 # ------------------------------------------------------------------------------------------ hosts

@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import optax
 
 from .depth.align import align
 from .model import SSDModel
@@ -48,18 +50,20 @@ def sample_latent(model: SSDModel, params: Mapping, rgb_latent: jax.Array, noise
     """DDIM from ``x_T = noise`` ``[B, h, w, 4]`` given the scaled image latent ``[B, h, w, 4]``:
     the final scaled depth latent ``[B, h, w, 4]`` (float32)."""
     cfg = model.config.scheduler
-    emb = jnp.asarray(params["text_embedding"]).reshape((1,) + tuple(params["text_embedding"].shape[-2:]))
-    emb = jnp.broadcast_to(emb, (rgb_latent.shape[0],) + emb.shape[1:])
     timesteps = jnp.asarray(schedule.timesteps, jnp.int32)
     abar, abar_prev = jnp.asarray(schedule.alpha_bar), jnp.asarray(schedule.alpha_bar_prev)
 
     def step(i, x):
-        t = jnp.full((x.shape[0],), timesteps[i])
-        out = model.unet.apply({"params": params["unet"]}, jnp.concatenate([rgb_latent, x], axis=-1), t, emb)
-        x_prev, _ = ddim_step(cfg, out.astype(jnp.float32), x, abar[i], abar_prev[i])
-        return x_prev
+        out = model.unet_output(params, rgb_latent, x, jnp.full((x.shape[0],), timesteps[i]))
+        return ddim_step(cfg, out, x, abar[i], abar_prev[i])[0]
 
     return jax.lax.fori_loop(0, len(schedule), step, noise.astype(jnp.float32))
+
+
+def lower_median(members: jax.Array) -> jax.Array:
+    """``[B, E, ...]`` -> ``[B, ...]``: the pixel-wise median over E, the lower middle one for an even E
+    (as ``torch.median``, which Marigold and Marigold-DC use)."""
+    return jnp.sort(members, axis=1)[:, (members.shape[1] - 1) // 2]
 
 
 def predict_ls(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Array, sparse: jax.Array,
@@ -80,8 +84,7 @@ def predict_ls(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Arra
     if rel.shape[1:] != sparse.shape[1:]:
         rel = jax.image.resize(rel, (rel.shape[0],) + tuple(sparse.shape[1:]), "linear", antialias=False)
     members, degenerate = align(rel, jnp.repeat(sparse, e, axis=0), jnp.repeat(valid, e, axis=0))
-    members = members.reshape((b, e) + members.shape[1:])
-    median = jnp.sort(members, axis=1)[:, (e - 1) // 2]  # the lower middle for even E, as torch.median
+    median = lower_median(members.reshape((b, e) + members.shape[1:]))
     return median, rel.reshape((b, e) + rel.shape[1:]), degenerate.reshape(b, e).any(axis=1)
 
 
@@ -91,75 +94,110 @@ def predict_ls(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Arra
 DC_LR_LATENT, DC_LR_AFFINE = 0.05, 0.005  # Marigold-DC's Adam learning rates (its default: 50 steps, trailing)
 
 
+class DCProblem(NamedTuple):
+    """What stays fixed through Marigold-DC's loop, per member (N = B * E, member-major per image)."""
+
+    rgb_latent: jax.Array  # [N, h, w, 4] the scaled image latent
+    sparse: jax.Array  # [N, H, W] metres at the input resolution
+    valid: jax.Array  # [N, H, W] bool
+    lower: jax.Array  # [N] the smallest sparse depth (metres)
+    span: jax.Array  # [N] largest minus smallest (metres)
+    count: jax.Array  # [N] float32 number of points (at least 1)
+
+
+class DCState(NamedTuple):
+    """Marigold-DC's optimisation variables and their Adam states, per member."""
+
+    latent: jax.Array  # [N, h, w, 4] x_t (scaled latent space)
+    scale: jax.Array  # [N]
+    shift: jax.Array  # [N]
+    opt_latent: Any
+    opt_affine: Any
+
+
+def _adams(lr_latent: float, lr_affine: float):
+    return optax.adam(lr_latent), optax.adam(lr_affine)
+
+
+def dc_start(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Array, sparse: jax.Array, valid: jax.Array,
+             lr_latent: float = DC_LR_LATENT, lr_affine: float = DC_LR_AFFINE) -> tuple[DCProblem, DCState]:
+    """The problem and the starting state (``x_T = noise``, ``scale = shift = 1``); arguments as
+    :func:`predict_dc`."""
+    b, e = noise.shape[:2]
+    sp, vd = jnp.repeat(sparse, e, axis=0), jnp.repeat(valid, e, axis=0)
+    lower = jnp.min(jnp.where(vd, sp, jnp.inf), axis=(1, 2))
+    span = jnp.max(jnp.where(vd, sp, -jnp.inf), axis=(1, 2)) - lower
+    count = jnp.maximum(vd.sum(axis=(1, 2)), 1).astype(jnp.float32)
+    problem = DCProblem(jnp.repeat(model.encode_rgb(params, rgb), e, axis=0), sp, vd, lower, span, count)
+    x = noise.reshape((b * e,) + noise.shape[2:]).astype(jnp.float32)
+    ones = jnp.ones((b * e,), jnp.float32)
+    opt_latent, opt_affine = _adams(lr_latent, lr_affine)
+    return problem, DCState(x, ones, ones, opt_latent.init(x), opt_affine.init((ones, ones)))
+
+
+def dc_unit_depth(model: SSDModel, params: Mapping, problem: DCProblem, latent: jax.Array,
+                  crop: tuple[int, int] | None = None) -> jax.Array:
+    """Scaled latent ``[N, h, w, 4]`` -> D's depth ``[N, H, W]`` in [0, 1], unpadded (``crop``) and
+    bilinear to the input resolution; D recomputes its activations block by block when differentiated."""
+    d = (model.decode_plain(params, latent, remat=True) + 1.0) / 2.0
+    if crop is not None:
+        d = d[:, : crop[0], : crop[1]]
+    if d.shape[1:] != problem.sparse.shape[1:]:
+        d = jax.image.resize(d, (d.shape[0],) + tuple(problem.sparse.shape[1:]), "linear", antialias=False)
+    return d
+
+
+def dc_metric(problem: DCProblem, unit: jax.Array, scale: jax.Array, shift: jax.Array) -> jax.Array:
+    """Marigold-DC's metric map ``scale^2 * span * d + shift^2 * lower`` ``[N, H, W]`` metres."""
+    return (scale ** 2 * problem.span)[:, None, None] * unit + (shift ** 2 * problem.lower)[:, None, None]
+
+
+def dc_step(model: SSDModel, params: Mapping, problem: DCProblem, state: DCState, schedule: DDIMSchedule, i,
+            crop: tuple[int, int] | None = None, lr_latent: float = DC_LR_LATENT,
+            lr_affine: float = DC_LR_AFFINE) -> DCState:
+    """Guided step ``i`` (an int or a traced index into ``schedule``): the UNet's v at ``x_t``; x0 by
+    the scheduler; the L1 + MSE loss of x0's metric map on the points, back-propagated through D
+    and the UNet to ``x_t``, scale and shift; the latent's gradient rescaled to the predicted
+    epsilon's norm; one Adam step; then the DDIM step from the updated latent with the same v."""
+    cfg = model.config.scheduler
+    t = jnp.full((state.latent.shape[0],), jnp.asarray(schedule.timesteps, jnp.int32)[i])
+    abar, abar_prev = jnp.asarray(schedule.alpha_bar)[i], jnp.asarray(schedule.alpha_bar_prev)[i]
+
+    def loss(variables):
+        x, scale, shift = variables
+        v = model.unet_output(params, problem.rgb_latent, x, t)
+        x0 = ddim_step(cfg, v, x, abar, abar)[1]
+        err = jnp.where(problem.valid, dc_metric(problem, dc_unit_depth(model, params, problem, x0, crop), scale, shift)
+                        - problem.sparse, 0.0)
+        per_member = (jnp.abs(err).sum(axis=(1, 2)) + (err ** 2).sum(axis=(1, 2))) / problem.count
+        return per_member.sum(), v  # members are independent: each one's gradient is its own loss's
+
+    (_, v), (gx, gscale, gshift) = jax.value_and_grad(loss, has_aux=True)((state.latent, state.scale, state.shift))
+    eps = x0_and_eps(v, state.latent, abar, cfg.prediction_type)[1]
+    norm = lambda a: jnp.sqrt((a ** 2).sum(axis=(1, 2, 3)))  # noqa: E731
+    ratio = norm(eps) / jnp.maximum(norm(gx), 1e-8)
+    opt_latent, opt_affine = _adams(lr_latent, lr_affine)
+    update, s_latent = opt_latent.update(gx * ratio[:, None, None, None], state.opt_latent)
+    (du, dv), s_affine = opt_affine.update((gscale, gshift), state.opt_affine)
+    x = ddim_step(cfg, v, state.latent + update, abar, abar_prev)[0]
+    return DCState(x, state.scale + du, state.shift + dv, s_latent, s_affine)
+
+
 def predict_dc(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Array, sparse: jax.Array,
                valid: jax.Array, schedule: DDIMSchedule, crop: tuple[int, int] | None = None,
                lr_latent: float = DC_LR_LATENT, lr_affine: float = DC_LR_AFFINE):
-    """Marigold-DC, as its authors' ``marigold_dc.py`` runs it, all members at once.
-
-    Per member: ``scale = shift = 1``; metric ``= scale^2 (c_max - c_min) d + shift^2 c_min`` with d the
-    decoded depth in [0, 1] (unpadded, bilinear to the input size) and c the image's sparse points.
-    Per step: the UNet's output v at ``x_t``; x0 by the scheduler; the L1 + MSE loss of x0's metric
-    map on the points, back-propagated through the decoder and the UNet to ``x_t``, scale and
-    shift; the latent's gradient rescaled to the norm of the predicted epsilon; one Adam step (lr
-    ``lr_latent`` on the latent, ``lr_affine`` on scale and shift); then the DDIM step from the
-    updated latent with the same v. Arguments and returns as :func:`predict_ls`.
-    """
-    import optax
-
-    cfg = model.config.scheduler
+    """Marigold-DC, as its authors' ``marigold_dc.py`` runs it, all members at once: :func:`dc_start`,
+    :func:`dc_step` for each of the schedule's timesteps (one ``fori_loop``), then the metric map
+    of the final latent. Per member ``scale = shift = 1`` at the start; the metric map is
+    :func:`dc_metric` of D's depth in [0, 1] with lower/span from the image's sparse points.
+    Arguments and returns as :func:`predict_ls` (``relative``: D's depth mapped to [-1, 1]; never
+    degenerate: the fit is the optimisation itself)."""
     b, e = noise.shape[:2]
-    latent = jnp.repeat(model.encode_rgb(params, rgb), e, axis=0)
-    sp, vd = jnp.repeat(sparse, e, axis=0), jnp.repeat(valid, e, axis=0)  # [B*E, H, W]
-    lower = jnp.min(jnp.where(vd, sp, jnp.inf), axis=(1, 2))
-    span = jnp.max(jnp.where(vd, sp, -jnp.inf), axis=(1, 2)) - lower
-    n = jnp.maximum(vd.sum(axis=(1, 2)), 1).astype(jnp.float32)
-    emb = jnp.asarray(params["text_embedding"]).reshape((1,) + tuple(params["text_embedding"].shape[-2:]))
-    emb = jnp.broadcast_to(emb, (latent.shape[0],) + emb.shape[1:])
-    timesteps = jnp.asarray(schedule.timesteps, jnp.int32)
-    abar, abar_prev = jnp.asarray(schedule.alpha_bar), jnp.asarray(schedule.alpha_bar_prev)
-    decode = jax.checkpoint(model.decode_plain)  # its activations recomputed in the backward pass
-
-    def unit_depth(z):  # scaled latent -> [B*E, H, W] in [0, 1] at the input resolution
-        d = (decode(params, z) + 1.0) / 2.0
-        if crop is not None:
-            d = d[:, : crop[0], : crop[1]]
-        if d.shape[1:] != sp.shape[1:]:
-            d = jax.image.resize(d, (d.shape[0],) + tuple(sp.shape[1:]), "linear", antialias=False)
-        return d
-
-    def metric(z, scale, shift):
-        return (scale ** 2 * span)[:, None, None] * unit_depth(z) + (shift ** 2 * lower)[:, None, None]
-
-    def loss(variables, t, a):
-        x, scale, shift = variables
-        v = model.unet.apply({"params": params["unet"]}, jnp.concatenate([latent, x], axis=-1), t, emb)
-        v = v.astype(jnp.float32)
-        _, x0 = ddim_step(cfg, v, x, a, a)
-        err = jnp.where(vd, metric(x0, scale, shift) - sp, 0.0)
-        per_member = (jnp.abs(err).sum(axis=(1, 2)) + (err ** 2).sum(axis=(1, 2))) / n
-        return per_member.sum(), v  # members are independent: each one's gradient is its own loss's
-
-    opt_latent, opt_affine = optax.adam(lr_latent), optax.adam(lr_affine)
-    ones = jnp.ones((latent.shape[0],), jnp.float32)
-    x = noise.reshape((b * e,) + noise.shape[2:]).astype(jnp.float32)
-
-    def step(i, carry):
-        x, scale, shift, s_latent, s_affine = carry
-        t = jnp.full((x.shape[0],), timesteps[i])
-        (_, v), (gx, gscale, gshift) = jax.value_and_grad(loss, has_aux=True)((x, scale, shift), t, abar[i])
-        _, eps = x0_and_eps(v, x, abar[i], cfg.prediction_type)
-        ratio = jnp.sqrt((eps ** 2).sum(axis=(1, 2, 3))) / jnp.maximum(jnp.sqrt((gx ** 2).sum(axis=(1, 2, 3))), 1e-8)
-        update, s_latent = opt_latent.update(gx * ratio[:, None, None, None], s_latent)
-        x = x + update
-        (du, dv), s_affine = opt_affine.update((gscale, gshift), s_affine)
-        x, _ = ddim_step(cfg, v, x, abar[i], abar_prev[i])
-        return x, scale + du, shift + dv, s_latent, s_affine
-
-    carry = (x, ones, ones, opt_latent.init(x), opt_affine.init((ones, ones)))
-    x, scale, shift, _, _ = jax.lax.fori_loop(0, len(schedule), step, carry)
-    unit = unit_depth(x)
-    members = (scale ** 2 * span)[:, None, None] * unit + (shift ** 2 * lower)[:, None, None]
-    members = members.reshape((b, e) + members.shape[1:])
-    median = jnp.sort(members, axis=1)[:, (e - 1) // 2]
+    problem, state = dc_start(model, params, rgb, noise, sparse, valid, lr_latent, lr_affine)
+    state = jax.lax.fori_loop(0, len(schedule), lambda i, st: dc_step(model, params, problem, st, schedule, i, crop,
+                                                                     lr_latent, lr_affine), state)
+    unit = dc_unit_depth(model, params, problem, state.latent, crop)
+    members = dc_metric(problem, unit, state.scale, state.shift)
     rel = unit * 2.0 - 1.0
-    return median, rel.reshape((b, e) + rel.shape[1:]), jnp.zeros((b,), bool)
+    return (lower_median(members.reshape((b, e) + members.shape[1:])), rel.reshape((b, e) + rel.shape[1:]),
+            jnp.zeros((b,), bool))

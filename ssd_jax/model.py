@@ -55,6 +55,7 @@ class SSDModel:
         self.conv_algorithm = conv_dispatch.check_algorithm(conv_algorithm or conv_dispatch.conv_algorithm())
         conv = self.conv_algorithm
         self.vae = AutoencoderKL(config.vae, self.dtype, conv_algorithm=conv)
+        self.vae_remat = AutoencoderKL(config.vae, self.dtype, conv_algorithm=conv, remat_decoder=True)
         self.unet = UNet2DConditionModel(config.unet, self.dtype, remat, conv_algorithm=conv)
         self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask, conv_algorithm=conv)
         self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
@@ -71,23 +72,28 @@ class SSDModel:
     def denoise(self, params: Mapping, rgb_latent: jax.Array) -> jax.Array:
         """Single step from x_T = 0: scaled depth latent x0 ``[B, h, w, 4]``."""
         x_t = jnp.zeros_like(rgb_latent)
+        out = self.unet_output(params, rgb_latent, x_t, jnp.full((rgb_latent.shape[0],), self.config.timestep))
+        return predicted_x0(out, x_t.astype(jnp.float32), self.alpha_bar, self.config.scheduler.prediction_type)
+
+    def unet_output(self, params: Mapping, rgb_latent: jax.Array, x_t: jax.Array, t: jax.Array) -> jax.Array:
+        """The UNet's output (v for Marigold) ``[B, h, w, 4]`` float32 on ``concat(rgb_latent, x_t)`` at
+        timesteps ``t [B]``, conditioned on the empty-prompt embedding."""
         emb = jnp.asarray(params["text_embedding"]).reshape((1,) + tuple(params["text_embedding"].shape[-2:]))
         emb = jnp.broadcast_to(emb, (rgb_latent.shape[0],) + emb.shape[1:])
-        out = self.unet.apply({"params": params["unet"]}, jnp.concatenate([rgb_latent, x_t], axis=-1),
-                              jnp.full((rgb_latent.shape[0],), self.config.timestep), emb)
-        return predicted_x0(out.astype(jnp.float32), x_t.astype(jnp.float32), self.alpha_bar,
-                            self.config.scheduler.prediction_type)
+        out = self.unet.apply({"params": params["unet"]}, jnp.concatenate([rgb_latent, x_t], axis=-1), t, emb)
+        return out.astype(jnp.float32)
 
     def decode(self, params: Mapping, x0: jax.Array, cond: jax.Array) -> jax.Array:
         """Scaled depth latent + condition ``[B, H, W, 3|4]`` -> relative depth ``[B, H, W]`` in [-1, 1]."""
         img = self.decoder.apply({"params": params["conditional_decoder"]}, x0 / self.scaling, cond)
         return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
 
-    def decode_plain(self, params: Mapping, x0: jax.Array) -> jax.Array:
+    def decode_plain(self, params: Mapping, x0: jax.Array, remat: bool = False) -> jax.Array:
         """Scaled depth latent -> relative depth ``[B, H, W]`` through the plain VAE decoder D, run
-        from D_C's ``post_quant_conv`` + ``decoder`` params (D itself when D_C is untrained)."""
-        img = self.vae.apply({"params": plain_vae_decoder_params(params)}, x0 / self.scaling,
-                             method=AutoencoderKL.decode)
+        from D_C's ``post_quant_conv`` + ``decoder`` params (D itself when D_C is untrained).
+        ``remat``: a backward pass through it recomputes D's activations block by block."""
+        vae = self.vae_remat if remat else self.vae
+        img = vae.apply({"params": plain_vae_decoder_params(params)}, x0 / self.scaling, method=AutoencoderKL.decode)
         return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
 
     def relative_depth(self, params: Mapping, rgb: jax.Array, cond: jax.Array | None, method: str = "ssd") -> jax.Array:

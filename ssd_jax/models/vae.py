@@ -137,16 +137,19 @@ class Decoder(nn.Module):
 
 
 class AutoencoderKL(nn.Module):
-    """The VAE. ``encode``: image -> latent mean (unscaled); ``decode``: latent (unscaled) -> image."""
+    """The VAE. ``encode``: image -> latent mean (unscaled); ``decode``: latent (unscaled) -> image.
+    ``remat_decoder``: D's blocks recompute their activations in a backward pass through D (Marigold-DC
+    differentiates it at full resolution), one block at a time; the forward alone is unchanged."""
 
     config: VAEConfig
     dtype: Dtype = jnp.float32
     conv_algorithm: str = default_conv_algorithm()
+    remat_decoder: bool = False
 
     def setup(self):
         cfg = self.config
         self.encoder = Encoder(cfg, self.dtype, conv_algorithm=self.conv_algorithm)
-        self.decoder = Decoder(cfg, self.dtype, conv_algorithm=self.conv_algorithm)
+        self.decoder = Decoder(cfg, self.dtype, self.remat_decoder, conv_algorithm=self.conv_algorithm)
         if cfg.use_quant_conv:
             self.quant_conv = conv(2 * cfg.latent_channels, 1, dtype=self.dtype, algorithm=self.conv_algorithm)
         if cfg.use_post_quant_conv:
