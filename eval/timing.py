@@ -154,16 +154,18 @@ def print_table(rows: list[dict], title: str) -> None:
                           "" if r.get("ratio") is None else f"{r['ratio']:.3f}"]))
 
 
-def runtime_row(size: str, dtype: str, ssd_rows: list[dict] | None, dc_rows: list[dict], steps: int) -> dict:
+def runtime_row(size: str, dtype: str, ssd_rows: list[dict] | None, dc_rows: list[dict], steps: int, cpu: bool) -> dict:
     """One row of the runtime table (the paper's Table 3) from one interleaved run: seconds per
     image of SSD and of Marigold-DC at 50 steps. Where fewer steps were timed, the 50-step time is
     projected as ``50 / steps`` times the measured run, an upper bound (E and the final D, run once
-    per image, are counted in each step), and marked so."""
+    per image, are counted in each step), and marked so. Memory: XLA's buffers (JAX), the device
+    allocator's peak (GPU) or the worker process's peak resident set (CPU: all it holds, the
+    weights of every method included)."""
     def pick(rows, prefix):
         found = [r for r in rows or [] if r["runner"].startswith(prefix)]
         return min(found, key=lambda r: r["stats"]["median_s"]) if found else None
 
-    row = {"size": size, "dtype": dtype, "dc_steps_timed": steps, "projected": steps != DC_FULL_STEPS}
+    row = {"size": size, "dtype": dtype, "dc_steps_timed": steps, "projected": steps != DC_FULL_STEPS, "cpu": cpu}
     for framework in ("jax", "torch"):
         ssd, dc = pick(ssd_rows, framework), pick(dc_rows, framework)
         if dc is None:
@@ -193,7 +195,7 @@ def print_runtime(rows: list[dict]) -> None:
     print("\nruntime, seconds per image (the paper's Table 3, RTX 4090: Marigold-DC 25 s, Marigold-SSD 0.38 s at "
           "640x480, 66x); Marigold-DC at 50 steps, * = projected from the steps timed (an upper bound)")
     head = ("size", "dtype", "framework", "SSD mean", "SSD median", "DC s/step", "DC 50 mean", "DC 50 median", "DC/SSD",
-            "DC peak GiB", "JAX/torch DC per step")
+            "DC XLA GiB", "DC device peak GiB", "worker peak RSS GiB", "JAX/torch DC per step")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
     for r in rows:
@@ -202,14 +204,14 @@ def print_runtime(rows: list[dict]) -> None:
             if framework not in r:
                 continue
             f = r[framework]
-            mem = f["dc_xla_memory_bytes"] if framework == "jax" and f["dc_xla_memory_bytes"] else f["dc_peak_memory_bytes"]
-            if mem is None or (framework == "torch" and not mem):
-                mem = f["dc_peak_rss_bytes"]
             ratio = r.get("jax_over_torch_dc_per_step") if framework == "jax" else None
             print(" | ".join([r["size"], r["dtype"], framework, _s(f.get("ssd_mean_s")), _s(f.get("ssd_median_s")),
                               _s(f["dc_per_step_median_s"]), _s(f["dc_50_mean_s"]) + mark,
                               _s(f["dc_50_median_s"]) + mark,
-                              "" if "dc_over_ssd" not in f else f"{f['dc_over_ssd']:.1f}x", _gb(mem),
+                              "" if "dc_over_ssd" not in f else f"{f['dc_over_ssd']:.1f}x",
+                              "" if f["dc_xla_memory_bytes"] is None else _gb(f["dc_xla_memory_bytes"]),
+                              "" if r["cpu"] else _gb(f["dc_peak_memory_bytes"]),
+                              _gb(f["dc_peak_rss_bytes"]) if r["cpu"] else "",
                               "" if ratio is None else f"{ratio:.3f}"]))
 
 
@@ -453,7 +455,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
                                                   f"{_gb(info.get('xla_memory_bytes'))} GiB)")
                     if "marigold-dc" in rows:
                         report["runtime"].append(runtime_row(f"{w}x{h}", dtype, rows.get("ssd"), rows["marigold-dc"],
-                                                             dc_steps))
+                                                             dc_steps, cpu_mode))
                     args.json.write_text(json.dumps(report, indent=2))  # partial results survive a crash
         if report["runtime"]:
             print_runtime(report["runtime"])

@@ -29,13 +29,17 @@ def _torch_threads():
 
 @pytest.fixture(autouse=True, scope="session")
 def _compile_cache(tmp_path_factory):
-    """CLIs run by the tests share one persistent compilation cache, private to this session (and
-    shared by its pytest-xdist workers: JAX writes each entry whole)."""
+    """The tests and the CLIs they run share one persistent compilation cache, private to this
+    session (and shared by its pytest-xdist workers: JAX writes each entry whole), so that a
+    computation compiled by one test is loaded by the next one that builds it again."""
+    from ssd_jax.runtime import compile_cache
+
     base = tmp_path_factory.getbasetemp()
     root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
     cache = root / "xla_cache"
     cache.mkdir(exist_ok=True)
     os.environ["SSD_JAX_COMPILE_CACHE"] = str(cache)
+    compile_cache.enable(cache)
     yield
 
 

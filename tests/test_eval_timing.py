@@ -13,7 +13,7 @@ pytestmark = pytest.mark.cli
 
 def test_timing_harness_writes_interleaved_figures(tmp_path):
     out = tmp_path / "timing.json"
-    assert main(["--unet", "tiny", "--sizes", "32x32", "--warmup", "1", "--repeats", "2",
+    assert main(["--unet", "tiny", "--sizes", "32x32", "--warmup", "0", "--repeats", "2",
                  "--train", "--train-unet", "tiny", "--train-size", "32x32", "--second-process", "--json", str(out),
                  "--worker-env", "SSD_JAX_TIMING_PROBE=a=b"]) == 0
     rep = json.loads(out.read_text())
@@ -39,14 +39,30 @@ def test_timing_harness_writes_interleaved_figures(tmp_path):
     assert rep["machine"]["jax_conv_algorithm"] == "auto" and rep["machine"]["matmul_peak_tflops"]["float32"] > 0
 
 
-def test_one_process_mode(tmp_path):
+def test_one_process_mode_with_marigold_dc(tmp_path, capsys):
     out = tmp_path / "timing.json"
     assert main(["--unet", "tiny", "--sizes", "32x24", "--warmup", "0", "--repeats", "1", "--one-process",
-                 "--torch-layouts", "nchw", "--json", str(out)]) == 0
+                 "--torch-layouts", "nchw", "--methods", "ssd,marigold-dc", "--dc-steps", "2", "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert rep["machine"]["processes"] == "one"
     assert [r["runner"] for r in rep["forward"]] == ["jax float32", "torch float32 nchw"]
     assert rep["forward"][0]["setting"] == "32x24 float32 b1" and rep["forward"][0]["stats"]["n"] == 1
+    # Marigold-DC timed in the same interleaved run, and the runtime table built from both
+    dc = {r["runner"]: r for r in rep["marigold_dc"]}
+    assert set(dc) == {"jax marigold-dc float32", "torch marigold-dc float32 nchw"}
+    assert dc["jax marigold-dc float32"]["setting"] == "32x24 float32 b1 marigold-dc 2 step(s)"
+    assert dc["jax marigold-dc float32"]["xla_memory_bytes"] > 0
+    row, = rep["runtime"]
+    assert row["size"] == "32x24" and row["projected"] and row["dc_steps_timed"] == 2
+    jax_dc, jax_ssd = dc["jax marigold-dc float32"]["stats"]["median_s"], rep["forward"][0]["stats"]["median_s"]
+    assert row["jax"]["dc_50_median_s"] == pytest.approx(jax_dc * 25) and row["jax"]["dc_per_step_median_s"] == jax_dc / 2
+    assert row["jax"]["dc_over_ssd"] == pytest.approx(jax_dc * 25 / jax_ssd)
+    torch_dc = dc["torch marigold-dc float32 nchw"]["stats"]["median_s"]
+    assert row["jax_over_torch_dc_per_step"] == pytest.approx(jax_dc / torch_dc)
+    printed = capsys.readouterr().out
+    assert "runtime, seconds per image" in printed and "*(2)" in printed  # the projection is marked
+    with pytest.raises(SystemExit, match="--methods takes"):
+        main(["--methods", "ssd,marigold", "--json", str(tmp_path / "t.json")])
 
 
 def test_weights_round_trip_through_the_folder(tmp_path):
@@ -83,7 +99,7 @@ def test_train_alone_runs_each_step_in_a_fresh_process(tmp_path, monkeypatch):
     monkeypatch.setenv("SSD_JAX_COMPILE_CACHE", str(tmp_path / "cache"))  # JAX's first process compiles
     out = tmp_path / "timing.json"
     assert main(["--no-forward", "--train", "--train-alone", "--train-unet", "tiny", "--train-size", "32x32",
-                 "--warmup", "1", "--repeats", "2", "--torch-layouts", "nchw", "--json", str(out)]) == 0
+                 "--warmup", "0", "--repeats", "2", "--torch-layouts", "nchw", "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     rows = {r["runner"]: r for r in rep["train"]}
     assert set(rows) == {"jax train float32", "torch train float32 nchw"}
