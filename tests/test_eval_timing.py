@@ -135,3 +135,15 @@ def test_torch_reference_alone_has_the_weights_of_the_pair():
     assert flat.keys() == again.keys() and all(np.array_equal(flat[k], again[k]) for k in flat)
     other, _ = reference_torch(rc.TINY_VAE, rc.TINY_UNET, seed=4)
     assert not bool((other.state_dict()["unet.conv_in.weight"] == a["unet.conv_in.weight"]).all())
+
+
+def test_dc_parts_are_each_timed(tmp_path):
+    from eval.timing_dc_parts import main as parts_main
+
+    out = tmp_path / "parts.json"
+    assert parts_main(["--unet", "tiny", "--size", "32x24", "--repeats", "1", "--json", str(out)]) == 0
+    parts = json.loads(out.read_text())["median_s"]
+    names = ("unet forward", "unet forward+backward", "D forward")
+    assert {f"jax {n}" for n in names} | {"jax D forward+backward, remat", "jax D forward+backward, no remat"} <= set(parts)
+    assert {f"torch {lay} {n}" for lay in ("nchw", "channels_last") for n in (*names, "D forward+backward")} <= set(parts)
+    assert all(v > 0 for v in parts.values()) and len(parts) == 13
