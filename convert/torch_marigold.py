@@ -129,7 +129,8 @@ def plain_vae(ref) -> AutoencoderKL:
 
 def marigold_of(ref, config: SchedulerConfig, method: str) -> TorchMarigoldLS:
     """``method`` (``marigold-ls`` / ``marigold-dc``) on a ``TorchSSD``'s weights, parameters frozen
-    (Marigold-DC differentiates only its latent, scale and shift)."""
+    (Marigold-DC differentiates only its latent, scale and shift). The UNet is ``ref``'s own module,
+    so ``ref``'s UNet is frozen too: build a fresh ``ref`` to train it."""
     cls = TorchMarigoldDC if method == "marigold-dc" else TorchMarigoldLS
     model = cls(plain_vae(ref), ref.unet, ref.text_embedding[0], ddim_scheduler(config, method)).eval()
     for p in model.parameters():
