@@ -37,11 +37,7 @@ from . import reference_configs as rc
 from .reference_pair import reference_pair
 from .torch_marigold import marigold_of
 from .torch_models import to_nchw
-
-
-def _rel(a, b) -> float:
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-30))
+from .verify import _rel
 
 
 def dc_inputs(h: int, w: int, latent_hw: tuple[int, int], seed: int = 0, density: float = 0.05):

@@ -46,6 +46,7 @@ def time_parts(unet: str, size: tuple[int, int], repeats: int) -> dict[str, floa
 
     from convert.reference_pair import reference_pair
     from convert.torch_marigold import marigold_of
+    from ssd_jax import marigold
     from ssd_jax.model import SSDModel
 
     from .timing_runners import dc_scheduler, model_configs
@@ -56,8 +57,7 @@ def time_parts(unet: str, size: tuple[int, int], repeats: int) -> dict[str, floa
     del ref
     params = jax.device_put(params)
     model = SSDModel(config)
-    f = 2 ** (len(config.vae.block_out_channels) - 1)
-    h, w = size[0] // f, size[1] // f
+    h, w = marigold.latent_size(model, size)
     rng = np.random.default_rng(0)
     latent, image = (rng.standard_normal((1, h, w, 4)).astype(np.float32) for _ in range(2))
     x, img, t = jnp.asarray(latent), jnp.asarray(image), jnp.full((1,), 999)

@@ -238,12 +238,11 @@ def dc_scheduler():
     return SchedulerConfig.from_diffusers(rc.MARIGOLD_SCHEDULER)
 
 
-def dc_inputs(h: int, w: int, vae_blocks: int, seed: int = 0):
-    """One image's forward inputs and its x_T ``[1, 1, h, w, 4]`` at the latent size of a VAE with
-    ``vae_blocks`` blocks (one ensemble member)."""
+def dc_inputs(h: int, w: int, latent_hw: tuple[int, int], seed: int = 0):
+    """One image's forward inputs and its x_T ``[1, 1, *latent_hw, 4]`` (one ensemble member;
+    ``latent_hw`` from ``ssd_jax.marigold.latent_size``)."""
     rgb, sparse, valid = forward_inputs(1, h, w, seed)
-    f = 2 ** (vae_blocks - 1)
-    noise = np.random.default_rng(seed + 1).standard_normal((1, 1, h // f, w // f, 4)).astype(np.float32)
+    noise = np.random.default_rng(seed + 1).standard_normal((1, 1, *latent_hw, 4)).astype(np.float32)
     return rgb, sparse, valid, noise
 
 
@@ -256,7 +255,7 @@ def jax_marigold_dc(params, config, dtype: str, h: int, w: int, steps: int) -> t
 
     model = SSDModel(dataclasses.replace(config, scheduler=dc_scheduler()), dtype)
     schedule = marigold.schedule_for(model, steps, "marigold-dc")
-    rgb, sparse, valid, noise = (jnp.asarray(x) for x in dc_inputs(h, w, len(config.vae.block_out_channels)))
+    rgb, sparse, valid, noise = (jnp.asarray(x) for x in dc_inputs(h, w, marigold.latent_size(model, (h, w))))
     fn = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule))
     compiled, info = compile_timed(fn, None, params, rgb, noise, sparse, valid)
     return Runner(f"jax marigold-dc {dtype}", lambda: jax.block_until_ready(compiled(params, rgb, noise, sparse, valid)),
@@ -272,7 +271,8 @@ def torch_marigold_dc(ref, dtype: str, h: int, w: int, layout: str, steps: int) 
 
     device = next(ref.parameters()).device
     dc = marigold_of(ref, dc_scheduler(), "marigold-dc").to(device)
-    rgb, sparse, _, noise = dc_inputs(h, w, len(ref.vae.config.block_out_channels))
+    f = 2 ** (len(ref.vae.config.block_out_channels) - 1)  # as ssd_jax.marigold.latent_size, from torch's config
+    rgb, sparse, _, noise = dc_inputs(h, w, (h // f, w // f))
     rgb_t = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2))).to(device)
     noise_t = torch.from_numpy(np.ascontiguousarray(noise[0].transpose(0, 3, 1, 2))).to(device)
     if layout == "channels_last":
