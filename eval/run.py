@@ -27,7 +27,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ssd_jax.runtime import cpu_process
+from ssd_jax.runtime import cpu_process, xla_cpu_flags
 from ssd_jax.runtime.cli_logging import setup_logging
 
 from .benchmark import EvalError, EvalRequest, run
@@ -94,5 +94,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings()
+    method = build_parser().parse_known_args()[0].method
+    cpu_process.reexec_with_cpu_settings(xla_flags=not xla_cpu_flags.differentiates([method]))
     sys.exit(main())

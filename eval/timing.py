@@ -25,9 +25,10 @@ torch: ``convert.torch_marigold.TorchMarigoldDC``) on the same weights, one imag
 interleaved with SSD, and prints the runtime table: seconds per image of each, Marigold-DC at 50
 steps (projected from ``--dc-steps`` where fewer are timed, marked), DC/SSD, and JAX/torch per
 guided step. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
-malloc settings (``ssd_jax.runtime.host_malloc``) and the YNNPACK fusion flags
-(``ssd_jax.runtime.xla_cpu_flags``), which both workers inherit; ``SSD_JAX_DEFAULT_MALLOC=1`` and
-``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
+malloc settings (``ssd_jax.runtime.host_malloc``) and, unless it times a backward (``--train``
+or Marigold-DC, which run faster with XLA's defaults), the YNNPACK fusion flags
+(``ssd_jax.runtime.xla_cpu_flags``); both workers inherit them, and the JSON's ``machine`` records
+them. ``SSD_JAX_DEFAULT_MALLOC=1`` and ``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
 """
 
 from __future__ import annotations
@@ -506,5 +507,6 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings()
+    known = build_parser().parse_known_args()[0]
+    cpu_process.reexec_with_cpu_settings(xla_flags=not xla_cpu_flags.differentiates(known.methods.split(","), known.train))
     sys.exit(main())

@@ -9,7 +9,8 @@ the UNet forward + backward to its input latent (what the guidance differentiate
 D forward + backward to its latent (JAX with D rematerialised block by block, as ``predict_dc``
 runs it, and without), torch in NCHW and channels_last. Parts run one after another, not
 interleaved: this says where the time goes; ``eval.timing --methods ssd,marigold-dc`` gives the
-ratio of the whole step. On CPU the run re-executes itself with the benchmark's CPU settings.
+ratio of the whole step. On CPU the run re-executes itself with the kept heap and XLA's default
+fusions, as Marigold-DC runs (``ssd_jax.runtime.xla_cpu_flags``: a backward runs faster with them).
 """
 
 from __future__ import annotations
@@ -128,5 +129,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings()
+    cpu_process.reexec_with_cpu_settings(xla_flags=False)  # differentiates, as Marigold-DC: XLA's defaults
     sys.exit(main())

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .runtime import cpu_process
+from .runtime import cpu_process, xla_cpu_flags
 from .runtime.cli_logging import setup_logging
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -212,5 +212,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings()
+    method = build_parser().parse_known_args()[0].method
+    cpu_process.reexec_with_cpu_settings(xla_flags=not xla_cpu_flags.differentiates([method]))
     sys.exit(main())

@@ -129,3 +129,31 @@ def test_the_ynn_flags_leave_ynnpack_no_dot_or_reduce(tmp_path):
     (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1", xla_cpu_flags.OPT_OUT: "1"})
     assert "re-running" not in stderr and default["xla_flags"] is None
     assert default["ynn_fusions"] >= 1  # XLA's default hands YNNPACK the dot and the sum
+
+
+def test_differentiating_processes_keep_xla_defaults():
+    assert xla_cpu_flags.differentiates(["marigold-dc"]) and xla_cpu_flags.differentiates(["ssd"], train=True)
+    assert not xla_cpu_flags.differentiates(["ssd", "e2e-ls", "marigold-ls", "interpolation"])
+
+
+@pytest.mark.parametrize("module, args, flags", [
+    ("ssd_jax.infer", ["--method", "ssd"], True),
+    ("ssd_jax.infer", ["--method", "marigold-dc"], False),
+    ("eval.run", ["--method", "marigold-dc"], False),
+    ("eval.timing", ["--methods", "ssd"], True),
+    ("eval.timing", ["--methods", "ssd,marigold-dc"], False),
+    ("eval.timing", ["--train"], False),
+])
+def test_entry_points_set_the_ynn_flags_unless_they_differentiate(tmp_path, module, args, flags):
+    """Each entry point decides from its own command line, before JAX starts (here it then fails
+    on a missing input or a bad size, after the decision)."""
+    missing = str(tmp_path / "missing")
+    rest = {"ssd_jax.infer": ["--checkpoint", missing, "--image", missing, "--sparse", missing, "--out", missing],
+            "eval.run": ["--data", missing, "--out", missing],
+            "eval.timing": ["--sizes", "bogus"]}[module]
+    environ = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_cpu_flags.OPT_OUT)}
+    environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **{host_malloc.OPT_OUT: "1"})
+    run = subprocess.run([sys.executable, "-m", module, *args, *rest], env=environ, capture_output=True, text=True,
+                         timeout=300, check=False, cwd=tmp_path)
+    assert run.returncode != 0 and "Traceback" not in run.stderr, run.stderr[-2000:]
+    assert ("using XLA_FLAGS+=" in run.stderr) == flags, run.stderr[-2000:]

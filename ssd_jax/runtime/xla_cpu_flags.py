@@ -13,10 +13,19 @@ Measured on this model (2-core x86 CPU, fp32, 256x256 forward):
   YNNPACK's dots). So ``-individual_dot`` alone is the faster setting for a long-running process,
   and this default (no dots, no sums) the one that starts fast.
 
+- **Backward passes.** Without YNNPACK's dots, XLA:CPU's own dot runs the backward's form,
+  ``dx = dy @ W.T`` (contracting the weight's output axis), 2-6x slower than YNNPACK does at the
+  skinny shapes of a UNet on small maps: ``[48, 10240] @ W.T`` 65 ms against 12 ms, and the UNet's
+  forward + backward to its input at 256x192 took 4.6 s against 2.6 s with XLA's defaults; one
+  Marigold-DC guided step (E, UNet and D forward + backward, the last decode) 15.0 s against 12.9 s,
+  while SSD's forward took 7.7 s against 8.1 s. So a process that differentiates keeps XLA's
+  defaults (``differentiates``).
+
 ``XLA_FLAGS`` is read once, when JAX starts its CPU backend, so the inference and evaluation
-entry points set it in their process before that (``cpu_process.reexec_with_cpu_settings``);
-``train.run`` does not (the demo's training ran 37% slower with it). In your own script, set it
-before the first JAX computation.
+entry points set it in their process before that (``cpu_process.reexec_with_cpu_settings``), unless
+the process differentiates: ``train.run``, Marigold-DC (``--method marigold-dc``) and
+``eval.timing`` with ``--train`` or ``--methods ...marigold-dc``. In your own script, set it before
+the first JAX computation.
 """
 
 from __future__ import annotations
@@ -25,6 +34,16 @@ YNN_FUSION_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
 YNN_FUSION_TYPES = "-reduce,-individual_dot"  # remove these from XLA's default list
 SETTING = f"{YNN_FUSION_FLAG}={YNN_FUSION_TYPES}"
 OPT_OUT = "SSD_JAX_DEFAULT_XLA_FLAGS"  # set to 1 to keep XLA's defaults
+
+
+DIFFERENTIATING_METHODS = ("marigold-dc",)  # methods whose inference back-propagates (guided sampling)
+
+
+def differentiates(methods, train: bool = False) -> bool:
+    """Whether a process running ``methods`` (names as ``ssd_jax.infer --method``; with ``train``
+    also an optimizer step) back-propagates, and so should keep XLA's defaults rather than
+    ``SETTING`` (see the module's note on backward passes)."""
+    return train or any(m in DIFFERENTIATING_METHODS for m in methods)
 
 
 def ynn_flags_environment(environ: dict, on_cpu: bool) -> dict | None:
