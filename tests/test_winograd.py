@@ -115,7 +115,7 @@ def test_a_built_model_keeps_its_algorithm():
 
 
 @pytest.mark.parametrize("shape", [(1, 12, 10, 16), (2, 7, 9, 16)])  # even and odd sizes (partial tiles)
-def test_f4_forward_with_f2_gradient(shape):
+def test_f4_forward_and_gradient(shape):
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
     k = jnp.asarray(rng.standard_normal((3, 3, 16, 8)) / 12, jnp.float32)
@@ -153,7 +153,7 @@ def test_each_transform_pass_is_one_fusion_on_cpu():
     def loss(x, k):
         return jnp.sum(jnp.square(winograd.winograd_conv3x3_f4(x, k)))
     both = compiled_hlo(jax.grad(loss, (0, 1)), *shapes)
-    assert entry_fusions(both) <= 21 and instructions(both) <= 600
+    assert entry_fusions(both) <= 21 and instructions(both) <= 700  # F4's backward: 16 untiling phases (658)
 
 
 def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():

@@ -166,8 +166,8 @@ def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
 
 
 def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int = 2) -> tuple[jax.Array, jax.Array]:
-    """``(dx, dkernel)`` of ``winograd_conv3x3`` for the output cotangent ``dy`` ``[B, H, W, Cout]``,
-    written out: each transform's transpose (rows then columns), the output tiles as a reshape and
+    """``(dx, dkernel)`` of ``winograd_conv3x3(x, kernel, m)`` for the output cotangent ``dy``
+    ``[B, H, W, Cout]``, written out: each transform's transpose (rows then columns), the output tiles as a reshape and
     ``_untile``."""
     bt, g, at = _MATRICES[m]
     a = m + 2
@@ -184,11 +184,13 @@ def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int 
 
 @jax.custom_vjp
 def winograd_conv3x3_f4(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """F(4x4, 3x3) forward with the gradient of the F(2x2, 3x3) formulation.
+    """F(4x4, 3x3) forward, with its backward written out (``winograd_conv3x3_vjp``, m = 4): the
+    same gradient as autodiff of these transforms, ~10% faster through XLA:CPU (see ``_untile``).
 
-    Both compute the same convolution, so either's vjp is its gradient; F4's backward runs about
-    2x slower than F2's on XLA:CPU (its transforms have wider fan-in), so the backward is F2's,
-    written out (``winograd_conv3x3_vjp``): inference gets F4's speed, training F2's.
+    With XLA's default YNNPACK fusions, which every back-propagating entry point runs with
+    (``ssd_jax.runtime.xla_cpu_flags``), F4's backward is the faster one: D's forward + backward at
+    a 24x32 latent took 5.2 s against 6.0 s with F2's (4.5 against 5.2 s without remat). Under the
+    YNN flags (XLA's own dots) F4's ran ~2x slower than F2's.
     """
     return winograd_conv3x3(x, kernel, 4)
 
@@ -198,7 +200,7 @@ def _f4_fwd(x, kernel):
 
 
 def _f4_bwd(residuals, dy):
-    return winograd_conv3x3_vjp(*residuals, dy, 2)
+    return winograd_conv3x3_vjp(*residuals, dy, 4)
 
 
 winograd_conv3x3_f4.defvjp(_f4_fwd, _f4_bwd)
