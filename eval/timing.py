@@ -451,9 +451,10 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
                         label = setting if method == "ssd" else f"{setting} marigold-dc {dc_steps} step(s)"
                         rows[method] = _collect(label, b, runners, info)
                         report["forward" if method == "ssd" else "marigold_dc"] += rows[method]
+                        remat = {True: ", D rematerialised", False: ", D's activations kept"}.get(info.get("d_remat"), "")
                         print_table(rows[method], f"forward {label} (JAX compile {info['compile_s']:.1f} s, "
                                                   f"trace {info['trace_lower_s']:.1f} s, XLA memory "
-                                                  f"{_gb(info.get('xla_memory_bytes'))} GiB)")
+                                                  f"{_gb(info.get('xla_memory_bytes'))} GiB{remat})")
                     if "marigold-dc" in rows:
                         report["runtime"].append(runtime_row(f"{w}x{h}", dtype, rows.get("ssd"), rows["marigold-dc"],
                                                              dc_steps, cpu_mode))

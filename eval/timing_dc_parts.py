@@ -6,11 +6,12 @@
 On the same random weights (``convert.reference_pair``; D is D_C's D on both sides), each part of
 the step is timed alone, the median of ``--repeats`` calls after one untimed call: the UNet forward,
 the UNet forward + backward to its input latent (what the guidance differentiates), D forward,
-D forward + backward to its latent (JAX with D rematerialised block by block, as ``predict_dc``
-runs it, and without), torch in NCHW and channels_last. Parts run one after another, not
-interleaved: this says where the time goes; ``eval.timing --methods ssd,marigold-dc`` gives the
-ratio of the whole step. On CPU the run re-executes itself with the kept heap and XLA's default
-fusions, as Marigold-DC runs (``ssd_jax.runtime.xla_cpu_flags``: a backward runs faster with them).
+D forward + backward to its latent (JAX with D's activations kept, as ``predict_dc`` runs where
+they fit, and rematerialised block by block, as where they do not), torch in NCHW and
+channels_last. Parts run one after another, not interleaved: this says where the time goes;
+``eval.timing --methods ssd,marigold-dc`` gives the ratio of the whole step. On CPU the run
+re-executes itself with the kept heap and XLA's default fusions, as Marigold-DC runs
+(``ssd_jax.runtime.xla_cpu_flags``: a backward runs faster with them).
 """
 
 from __future__ import annotations

@@ -247,17 +247,25 @@ def dc_inputs(h: int, w: int, latent_hw: tuple[int, int], seed: int = 0):
 
 
 def jax_marigold_dc(params, config, dtype: str, h: int, w: int, steps: int) -> tuple[Runner, dict]:
-    """Marigold-DC for ``steps`` guided steps on one image, one member: the whole loop jitted."""
+    """Marigold-DC for ``steps`` guided steps on one image, one member: the whole loop jitted, with
+    D's activations kept for its backward where they fit in free memory, else recomputed, as
+    ``ssd_jax.pipeline`` runs it (``info["d_remat"]``)."""
     import jax.numpy as jnp
 
     from ssd_jax import marigold
     from ssd_jax.model import SSDModel
+    from ssd_jax.runtime.memory import free_bytes, needed_bytes
 
     model = SSDModel(dataclasses.replace(config, scheduler=dc_scheduler()), dtype)
     schedule = marigold.schedule_for(model, steps, "marigold-dc")
     rgb, sparse, valid, noise = (jnp.asarray(x) for x in dc_inputs(h, w, marigold.latent_size(model, (h, w))))
-    fn = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule))
-    compiled, info = compile_timed(fn, None, params, rgb, noise, sparse, valid)
+    for remat in (False, True):
+        fn = jax.jit(lambda p, r, n, s, v, remat=remat: marigold.predict_dc(model, p, r, n, s, v, schedule, remat=remat))
+        compiled, info = compile_timed(fn, None, params, rgb, noise, sparse, valid)
+        need, free = needed_bytes(compiled), free_bytes(jax.devices()[0])
+        if need is None or free is None or need <= free:
+            break
+    info["d_remat"] = remat
     return Runner(f"jax marigold-dc {dtype}", lambda: jax.block_until_ready(compiled(params, rgb, noise, sparse, valid)),
                   device_peak=jax_device_peak()), info
 

@@ -136,10 +136,11 @@ def dc_start(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Array,
 
 
 def dc_unit_depth(model: SSDModel, params: Mapping, problem: DCProblem, latent: jax.Array,
-                  crop: tuple[int, int] | None = None) -> jax.Array:
+                  crop: tuple[int, int] | None = None, remat: bool = True) -> jax.Array:
     """Scaled latent ``[N, h, w, 4]`` -> D's depth ``[N, H, W]`` in [0, 1], unpadded (``crop``) and
-    bilinear to the input resolution; D recomputes its activations block by block when differentiated."""
-    d = (model.decode_plain(params, latent, remat=True) + 1.0) / 2.0
+    bilinear to the input resolution. ``remat``: when differentiated, D recomputes its activations
+    block by block (less memory, one more D forward per step; the values are the same)."""
+    d = (model.decode_plain(params, latent, remat=remat) + 1.0) / 2.0
     if crop is not None:
         d = d[:, : crop[0], : crop[1]]
     if d.shape[1:] != problem.sparse.shape[1:]:
@@ -154,11 +155,12 @@ def dc_metric(problem: DCProblem, unit: jax.Array, scale: jax.Array, shift: jax.
 
 def dc_step(model: SSDModel, params: Mapping, problem: DCProblem, state: DCState, schedule: DDIMSchedule, i,
             crop: tuple[int, int] | None = None, lr_latent: float = DC_LR_LATENT,
-            lr_affine: float = DC_LR_AFFINE) -> DCState:
+            lr_affine: float = DC_LR_AFFINE, remat: bool = True) -> DCState:
     """Guided step ``i`` (an int or a traced index into ``schedule``): the UNet's v at ``x_t``; x0 by
     the scheduler; the L1 + MSE loss of x0's metric map on the points, back-propagated through D
     and the UNet to ``x_t``, scale and shift; the latent's gradient rescaled to the predicted
-    epsilon's norm; one Adam step; then the DDIM step from the updated latent with the same v."""
+    epsilon's norm; one Adam step; then the DDIM step from the updated latent with the same v.
+    ``remat``: D's backward recomputes its activations (:func:`dc_unit_depth`)."""
     cfg = model.config.scheduler
     t = jnp.full((state.latent.shape[0],), jnp.asarray(schedule.timesteps, jnp.int32)[i])
     abar, abar_prev = jnp.asarray(schedule.alpha_bar)[i], jnp.asarray(schedule.alpha_bar_prev)[i]
@@ -167,7 +169,7 @@ def dc_step(model: SSDModel, params: Mapping, problem: DCProblem, state: DCState
         x, scale, shift = variables
         v = model.unet_output(params, problem.rgb_latent, x, t)
         x0 = ddim_step(cfg, v, x, abar, abar)[1]
-        err = jnp.where(problem.valid, dc_metric(problem, dc_unit_depth(model, params, problem, x0, crop), scale, shift)
+        err = jnp.where(problem.valid, dc_metric(problem, dc_unit_depth(model, params, problem, x0, crop, remat), scale, shift)
                         - problem.sparse, 0.0)
         per_member = (jnp.abs(err).sum(axis=(1, 2)) + (err ** 2).sum(axis=(1, 2))) / problem.count
         return per_member.sum(), v  # members are independent: each one's gradient is its own loss's
@@ -185,17 +187,18 @@ def dc_step(model: SSDModel, params: Mapping, problem: DCProblem, state: DCState
 
 def predict_dc(model: SSDModel, params: Mapping, rgb: jax.Array, noise: jax.Array, sparse: jax.Array,
                valid: jax.Array, schedule: DDIMSchedule, crop: tuple[int, int] | None = None,
-               lr_latent: float = DC_LR_LATENT, lr_affine: float = DC_LR_AFFINE):
+               lr_latent: float = DC_LR_LATENT, lr_affine: float = DC_LR_AFFINE, remat: bool = True):
     """Marigold-DC, as its authors' ``marigold_dc.py`` runs it, all members at once: :func:`dc_start`,
     :func:`dc_step` for each of the schedule's timesteps (one ``fori_loop``), then the metric map
     of the final latent. Per member ``scale = shift = 1`` at the start; the metric map is
     :func:`dc_metric` of D's depth in [0, 1] with lower/span from the image's sparse points.
     Arguments and returns as :func:`predict_ls` (``relative``: D's depth mapped to [-1, 1]; never
-    degenerate: the fit is the optimisation itself)."""
+    degenerate: the fit is the optimisation itself). ``remat=False`` keeps D's activations for
+    its backward: D's forward + backward ~13% faster where they fit (``ssd_jax.pipeline`` tries it first)."""
     b, e = noise.shape[:2]
     problem, state = dc_start(model, params, rgb, noise, sparse, valid, lr_latent, lr_affine)
     state = jax.lax.fori_loop(0, len(schedule), lambda i, st: dc_step(model, params, problem, st, schedule, i, crop,
-                                                                     lr_latent, lr_affine), state)
+                                                                     lr_latent, lr_affine, remat), state)
     unit = dc_unit_depth(model, params, problem, state.latent, crop)
     members = dc_metric(problem, unit, state.scale, state.shift)
     rel = unit * 2.0 - 1.0

@@ -194,21 +194,30 @@ class Pipeline:
         self.processing_resolution = processing_resolution
         self.method = method
         self.sampling = sampling or Sampling()
-        if method in MULTISTEP:
+        if method == "marigold-dc":  # D's activations kept for its backward where they fit, else recomputed
+            schedule = marigold.schedule_for(self.model, self.sampling.steps, method)
+            self._variants = [jax.jit(lambda params, rgb, noise, sparse, valid, crop, remat=remat: marigold.predict_dc(
+                self.model, params, rgb, noise, sparse, valid, schedule, crop, remat=remat), static_argnames=("crop",))
+                for remat in (False, True)]
+        elif method in MULTISTEP:
             schedule, run = marigold.schedule_for(self.model, self.sampling.steps, method), MULTISTEP[method]
-            self._predict = jax.jit(lambda params, rgb, noise, sparse, valid, crop: run(
-                self.model, params, rgb, noise, sparse, valid, schedule, crop), static_argnames=("crop",))
+            self._variants = [jax.jit(lambda params, rgb, noise, sparse, valid, crop: run(
+                self.model, params, rgb, noise, sparse, valid, schedule, crop), static_argnames=("crop",))]
         else:
-            self._predict = jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))
+            self._variants = [jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))]
         self._compiled: dict = {}  # (input shapes, processing size) -> compiled forward
 
     def _compiled_for(self, args: tuple, size: tuple[int, int]):
-        """The forward compiled for these shapes, after checking that it fits in free memory."""
+        """The forward compiled for these shapes: the first of ``_variants`` (fastest first) that
+        fits in free memory."""
         key = (tuple(a.shape for a in args[1:]), size)
         if key not in self._compiled:
-            compiled = self._predict.lower(*args, crop=size).compile()
-            need, free = needed_bytes(compiled), free_bytes(jax.devices()[0])
-            if need is not None and free is not None and need > free:
+            for variant in self._variants:
+                compiled = variant.lower(*args, crop=size).compile()
+                need, free = needed_bytes(compiled), free_bytes(jax.devices()[0])
+                if need is None or free is None or need <= free:
+                    break
+            else:
                 raise InputError(f"at processing size {format_size(size)} the forward needs {need / 2**30:.1f} GiB "
                                  f"beyond the weights, and {free / 2**30:.1f} GiB are free: lower the processing "
                                  f"resolution (the default is {DEFAULT_PROCESSING_RESOLUTION})")

@@ -483,6 +483,33 @@ def test_an_input_too_large_for_free_memory_is_refused_before_it_runs(setup, mon
     assert "looks like millimetres (divide by 1000)" in caplog.text
 
 
+def test_marigold_dc_recomputes_d_only_where_its_activations_do_not_fit(setup, monkeypatch):
+    """The pipeline compiles the guided loop with D's activations kept, and only when that does not
+    fit in free memory (here: a stand-in figure) with D rematerialised; both give the same map."""
+    import ssd_jax.pipeline as pipeline_module
+    from ssd_jax.pipeline import Sampling
+
+    params, config = load_checkpoint(setup / "ckpt")
+    image, sparse = np.full((32, 48, 3), 90, np.uint8), _sparse(32, 48)
+    real = pipeline_module.needed_bytes
+
+    def predict(free: int):
+        pipe = Pipeline(params, config, processing_resolution=48, method="marigold-dc", sampling=Sampling(steps=2))
+        compiled = []
+        monkeypatch.setattr(pipeline_module, "needed_bytes", lambda c: compiled.append(c) or real(c))
+        monkeypatch.setattr(pipeline_module, "free_bytes", lambda device: free)
+        return pipe(image, sparse), compiled
+
+    fast, compiled = predict(2**50)
+    assert len(compiled) == 1  # the first variant (activations kept) fits
+    kept_need = real(compiled[0])
+    lean, compiled = predict(kept_need - 1)
+    assert len(compiled) == 2 and real(compiled[1]) < kept_need  # remat needs less
+    np.testing.assert_allclose(lean, fast, rtol=1e-5, atol=1e-5)
+    with pytest.raises(InputError, match="the forward needs"):
+        predict(1000)
+
+
 def test_a_sparse_map_in_centimetres_or_millimetres_is_named(caplog):
     from ssd_jax.pipeline import prepare_sparse
 

@@ -52,6 +52,7 @@ def test_one_process_mode_with_marigold_dc(tmp_path, capsys):
     assert set(dc) == {"jax marigold-dc float32", "torch marigold-dc float32 nchw"}
     assert dc["jax marigold-dc float32"]["setting"] == "32x24 float32 b1 marigold-dc 2 step(s)"
     assert dc["jax marigold-dc float32"]["xla_memory_bytes"] > 0
+    assert dc["jax marigold-dc float32"]["d_remat"] is False  # D's activations fit: kept, as the pipeline does
     row, = rep["runtime"]
     assert row["size"] == "32x24" and row["projected"] and row["dc_steps_timed"] == 2
     jax_dc, jax_ssd = dc["jax marigold-dc float32"]["stats"]["median_s"], rep["forward"][0]["stats"]["median_s"]

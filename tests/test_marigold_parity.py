@@ -90,6 +90,9 @@ def test_tiny_marigold_dc_matches_torch(tiny, steps, members):
     err = float(np.abs(np.asarray(depth[0]) - want).max() / np.abs(want).max())
     print(f"marigold-dc tiny 40x32, {steps} step(s), {members} member(s): max|depth err|/max depth = {err:.2e}")
     assert err <= 1e-4 and rel.shape == (1, members, 32, 40)
+    kept = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule, remat=False))
+    kept_depth = kept(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))[0]
+    assert float(np.abs(np.asarray(kept_depth[0]) - want).max() / np.abs(want).max()) <= 1e-4  # D's activations kept
     if steps == 2:  # the guidance does work: without its updates the map is another one
         still = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule,
                                                                   lr_latent=0.0, lr_affine=0.0))
