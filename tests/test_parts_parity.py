@@ -185,3 +185,17 @@ def test_chunked_attention_equals_unchunked():
         *(torch.from_numpy(a).transpose(1, 2) for a in (q, k, v))).transpose(1, 2).numpy()
     assert rel_err(full, ref) < TOL
     assert rel_err(chunked, ref) < TOL
+
+
+def test_chunked_attention_backward_keeps_one_block_of_logits():
+    """The gradient through query-chunked attention equals the unchunked one, and its backward
+    recomputes each block's logits rather than keeping all blocks' (each block is rematerialised):
+    XLA's temporaries stay far below the full ``[H, Nq, Nk]`` logits."""
+    q, k, v = (jnp.asarray(randn(1, n, 2, 16)) for n in (2048, 2048, 2048))
+    loss = lambda chunk: lambda q, k, v: jnp.sum(dot_product_attention(q, k, v, query_chunk=chunk) ** 2)  # noqa: E731
+    want = jax.grad(loss(4096), (0, 1, 2))(q, k, v)
+    got = jax.jit(jax.grad(loss(256), (0, 1, 2)))(q, k, v)
+    assert all(rel_err(np.asarray(g), np.asarray(w)) < TOL for g, w in zip(got, want))
+    temps = jax.jit(jax.grad(loss(256), (0, 1, 2))).lower(q, k, v).compile().memory_analysis().temp_size_in_bytes
+    full_logits = 2 * 2048 * 2048 * 4  # heads x queries x keys, f32: 32 MiB
+    assert temps < full_logits / 2, temps

@@ -46,7 +46,7 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, query_chunk:
     q ``[B, Nq, H, D]``, k and v ``[B, Nk, H, D]`` -> ``[B, Nq, H, D]``. On a GPU with bf16/fp16
     compute this is cuDNN's fused attention when it supports the shapes. Otherwise queries beyond
     ``query_chunk`` are processed in blocks (``lax.map``) so the logits never exceed
-    ``B * H * query_chunk * Nk`` floats.
+    ``B * H * query_chunk * Nk`` floats, in the backward pass too (each block is rematerialised).
     """
     fused = _cudnn_attention(q, k, v)
     if fused is not None:
@@ -59,7 +59,10 @@ def dot_product_attention(q: jax.Array, k: jax.Array, v: jax.Array, query_chunk:
     pad = n_blocks * query_chunk - nq
     qp = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0)))
     blocks = qp.reshape(b, n_blocks, query_chunk, h, d).transpose(1, 0, 2, 3, 4)
-    out = jax.lax.map(lambda qb: _attention_block(qb, k, v), blocks)
+    # Rematerialised per block: a backward recomputes each block's logits instead of keeping all of
+    # them (at 640x480 the UNet's 4,800-token attention kept 0.9 GiB per layer: logits and weights).
+    block = jax.checkpoint(_attention_block, prevent_cse=False)
+    out = jax.lax.map(lambda qb: block(qb, k, v), blocks)
     out = out.transpose(1, 0, 2, 3, 4).reshape(b, n_blocks * query_chunk, h, d)
     return out[:, :nq]
 
