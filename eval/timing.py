@@ -24,7 +24,9 @@ torch in turns, for models whose two optimizer states do not fit in memory side 
 torch: ``convert.torch_marigold.TorchMarigoldDC``) on the same weights, one image, one member,
 interleaved with SSD, and prints the runtime table: seconds per image of each, Marigold-DC at 50
 steps (projected from ``--dc-steps`` where fewer are timed, marked), DC/SSD, and JAX/torch per
-guided step. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
+guided step. Every table is printed with the host it ran on (``eval.host``: CPU model, cores, the
+ISA flags that decide the fast kernels, caches, XLA's and torch's measured matmul peaks), which
+the JSON's ``machine`` records too. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
 malloc settings (``ssd_jax.runtime.host_malloc``) and, unless it times a backward (``--train``
 or Marigold-DC, which run faster with XLA's defaults), the YNNPACK fusion flags
 (``ssd_jax.runtime.xla_cpu_flags``); both workers inherit them, and the JSON's ``machine`` records
@@ -46,7 +48,7 @@ from pathlib import Path
 from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
 from ssd_jax.sizes import parse_size
 
-from . import timing_workers
+from . import host, timing_workers
 from .timing_runners import model_configs
 
 METHODS = ("ssd", "marigold-dc")
@@ -139,8 +141,9 @@ def _gb(x):
     return "n/a" if x is None else f"{x / 2**30:.2f}"
 
 
-def print_table(rows: list[dict], title: str) -> None:
-    print(f"\n{title}")
+def print_table(rows: list[dict], title: str, host: str) -> None:
+    """A table of timed runners under ``title`` and the ``host`` line (``eval.host.describe``)."""
+    print(f"\n{title}\n{host}")
     head = ("setting", "runner", "median ms", "mean ms", "min-max ms", "img/s", "peak GiB", "TFLOP/img", "TFLOP/s",
             "JAX/torch")
     print(" | ".join(head))
@@ -191,10 +194,10 @@ def _s(x):
     return "" if x is None else (f"{x:.3f}" if x < 10 else f"{x:.1f}")
 
 
-def print_runtime(rows: list[dict]) -> None:
+def print_runtime(rows: list[dict], host: str) -> None:
     """The runtime table: seconds per image, Marigold-DC at 50 steps (projected where marked)."""
     print("\nruntime, seconds per image (the paper's Table 3, RTX 4090: Marigold-DC 25 s, Marigold-SSD 0.38 s at "
-          "640x480, 66x); Marigold-DC at 50 steps, * = projected from the steps timed (an upper bound)")
+          f"640x480, 66x); Marigold-DC at 50 steps, * = projected from the steps timed (an upper bound)\n{host}")
     head = ("size", "dtype", "framework", "SSD mean", "SSD median", "DC s/step", "DC 50 mean", "DC 50 median", "DC/SSD",
             "DC XLA GiB", "DC device peak GiB", "worker peak RSS GiB", "JAX/torch DC per step")
     print(" | ".join(head))
@@ -302,12 +305,19 @@ def _env_pairs(items: list[str]) -> dict:
     return env
 
 
-def load_models(jax_worker, torch_worker, unet: str, cuda: bool) -> None:
-    """The same random weights in both workers (through a temporary folder of .npy files)."""
-    with tempfile.TemporaryDirectory(prefix="ssd-jax-timing-") as folder:
-        target = None if jax_worker is torch_worker else folder
-        config = torch_worker.request("build_torch", unet, 0, target, cuda)
-        jax_worker.request("load_jax", target, config)
+def load_models(jax_worker, torch_worker, unet: str, cuda: bool, builder_env: dict | None = None) -> None:
+    """The same random weights in both workers (through a temporary folder of .npy files).
+    ``torch_worker`` None (``--no-torch``): a torch process of its own builds them and exits, so
+    that no process holds the torch model while JAX runs (at 640x480 both do not fit in 24 GB)."""
+    builder = torch_worker or timing_workers.Worker("torch", builder_env)
+    try:
+        with tempfile.TemporaryDirectory(prefix="ssd-jax-timing-") as folder:
+            target = None if jax_worker is builder else folder
+            config = builder.request("build_torch", unet, 0, target, cuda)
+            jax_worker.request("load_jax", target, config)
+    finally:
+        if torch_worker is None:
+            builder.close()
 
 
 def remote(worker, built: tuple[str, dict | None]) -> tuple[timing_workers.RemoteRunner, dict | None]:
@@ -412,12 +422,25 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     repeats = args.repeats or (20 if gpu else 3)
     layouts = [] if args.no_torch else args.torch_layouts.split(",")
     workers = [jax_worker] if jax_worker is torch_worker else [jax_worker, torch_worker]
+    builder_env = worker_envs(env)[1]
+    if args.no_torch and jax_worker is not torch_worker:
+        torch_worker.close()  # its versions are recorded; the weights are built by a process that exits
+        torch_worker, workers = None, [jax_worker]
+        machine["processes"] = "a JAX worker (the weights built by a torch process that exits)"
     report = {"machine": machine, "args": {k: str(v) for k, v in vars(args).items()}, "forward": [], "marigold_dc": [],
               "runtime": [], "train": []}
     methods = _methods(args.methods)
-    machine["matmul_peak_tflops"] = {d: jax_worker.request("matmul_peak", d) / 1e12 for d in dtypes}
-    print(f"device: {machine['device']} ({machine['jax_backend']}), {os.cpu_count()} CPUs, {machine['processes']}; "
-          "measured matmul peak " + ", ".join(f"{d} {v:.2f} TFLOP/s" for d, v in machine["matmul_peak_tflops"].items()))
+    machine["host"] = host.cpu_record()
+    peaks = {"XLA": {d: jax_worker.request("matmul_peak", d) / 1e12 for d in dtypes}}
+    if not args.no_torch:
+        peaks["torch"] = {d: torch_worker.request("torch_matmul_peak", d, cuda) / 1e12 for d in dtypes}
+    machine["matmul_peak_tflops"] = peaks
+    host_line = host.describe(machine["host"], peaks if cpu_mode else None)
+    if gpu:
+        host_line += f"; device {machine['device']}: " + ", ".join(
+            f"{d} matmul " + ", ".join(f"{fw} {per[d]:.1f}" for fw, per in peaks.items()) + " TFLOP/s" for d in dtypes)
+    machine["host_line"] = host_line
+    print(f"device: {machine['device']} ({machine['jax_backend']}), {machine['processes']}\n{host_line}")
 
     def run(setting: str, batch: int, runners: list, info: dict | None) -> list[dict]:
         interleave(runners, args.warmup, repeats, cpu_mode)
@@ -426,7 +449,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
         return _collect(setting, batch, runners, info)
 
     if not args.no_forward:
-        load_models(jax_worker, torch_worker, args.unet, cuda)
+        load_models(jax_worker, torch_worker, args.unet, cuda, builder_env)
         dc_steps = args.dc_steps or (DC_FULL_STEPS if gpu else 1)
         for (h, w) in sizes:
             for dtype in dtypes:
@@ -454,13 +477,13 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
                         remat = {True: ", D rematerialised", False: ", D's activations kept"}.get(info.get("d_remat"), "")
                         print_table(rows[method], f"forward {label} (JAX compile {info['compile_s']:.1f} s, "
                                                   f"trace {info['trace_lower_s']:.1f} s, XLA memory "
-                                                  f"{_gb(info.get('xla_memory_bytes'))} GiB{remat})")
+                                                  f"{_gb(info.get('xla_memory_bytes'))} GiB{remat})", host_line)
                     if "marigold-dc" in rows:
                         report["runtime"].append(runtime_row(f"{w}x{h}", dtype, rows.get("ssd"), rows["marigold-dc"],
                                                              dc_steps, cpu_mode))
                     args.json.write_text(json.dumps(report, indent=2))  # partial results survive a crash
         if report["runtime"]:
-            print_runtime(report["runtime"])
+            print_runtime(report["runtime"], host_line)
         for worker in workers:
             worker.request("drop_models")
 
@@ -471,7 +494,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
             for worker in workers:  # what they freed stays in their heap (the kept-heap malloc): they exit
                 worker.close()
         else:
-            load_models(jax_worker, torch_worker, unet, cuda)
+            load_models(jax_worker, torch_worker, unet, cuda, builder_env)
         b = args.train_batch
         fwd_layout = None  # torch's faster forward layout at this size, when measured
         for row in report["forward"]:
@@ -494,7 +517,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
             report["train"] += rows
             args.json.write_text(json.dumps(report, indent=2))
             cached = "".join(f", {t:.1f} s cached" for t in info.get("cached_compile_s", []))
-            print_table(rows, f"{setting} (JAX compile {info['compile_s']:.1f} s{cached})")
+            print_table(rows, f"{setting} (JAX compile {info['compile_s']:.1f} s{cached})", host_line)
 
     if args.second_process:
         h, w = sizes[0]
@@ -502,7 +525,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
         report["second_process"] = res
         print(f"\ncompile, fresh cache vs second process ({res['size']}): {res['first']['compile_s']:.1f} s -> "
               f"{res['second']['compile_s']:.2f} s (ratio {res['compile_ratio']:.3f}); trace+compile ratio "
-              f"{res['trace_compile_ratio']:.3f}")
+              f"{res['trace_compile_ratio']:.3f}\n{host_line}")
 
     args.json.write_text(json.dumps(report, indent=2))
 

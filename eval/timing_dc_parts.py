@@ -11,7 +11,8 @@ they fit, and rematerialised block by block, as where they do not), torch in NCH
 channels_last. Parts run one after another, not interleaved: this says where the time goes;
 ``eval.timing --methods ssd,marigold-dc`` gives the ratio of the whole step. On CPU the run
 re-executes itself with the kept heap and XLA's default fusions, as Marigold-DC runs
-(``ssd_jax.runtime.xla_cpu_flags``: a backward runs faster with them).
+(``ssd_jax.runtime.xla_cpu_flags``: a backward runs faster with them). The host
+(``eval.host``) is printed first and written to the JSON.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ import numpy as np
 
 from ssd_jax.runtime import cpu_process
 from ssd_jax.sizes import parse_size
+
+from . import host
 
 
 def _median_time(call, repeats: int) -> float:
@@ -123,9 +126,12 @@ def main(argv=None) -> int:
         raise SystemExit(f"error: {e}") from None
     if args.repeats < 1:
         raise SystemExit("error: --repeats must be >= 1")
+    record = host.cpu_record()
+    print(host.describe(record), flush=True)
     parts = time_parts(args.unet, size, args.repeats)
     if args.json:
-        args.json.write_text(json.dumps({"size": args.size, "unet": args.unet, "median_s": parts}, indent=2))
+        args.json.write_text(json.dumps({"size": args.size, "unet": args.unet, "median_s": parts, "host": record},
+                                        indent=2))
     return 0
 
 

@@ -106,19 +106,59 @@ class Runner:
                 "n": len(t), "times_s": list(t), **per_call, "peak_memory_bytes": max(mem) if mem else None}
 
 
-def matmul_peak(dtype: str, n: int = 4096) -> float:
+def _square_matmul_peak(make, max_n: int = 4096, min_call_s: float = 0.25) -> float:
+    """FLOP/s of an n x n @ n x n matmul, n doubling from 512 until one call takes ``min_call_s``
+    (or n reaches ``max_n``), then the best of 3 calls: a practical peak, in bounded time even where
+    a dtype falls back to slow kernels (torch's bf16 on a CPU without avx512_bf16: ~0.3 GFLOP/s).
+    ``make(n)`` returns a call that runs one matmul to completion."""
+    n = 512
+    while True:
+        call = make(n)
+        call()  # compile / first touch
+        t0 = time.perf_counter()
+        call()
+        first = time.perf_counter() - t0
+        if first >= min_call_s or n >= max_n:
+            break
+        n *= 2
+    times = [first]
+    for _ in range(2):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return 2 * n ** 3 / min(times)
+
+
+def matmul_peak(dtype: str) -> float:
     """FLOP/s of a large jitted matmul: a practical peak of this device for ``dtype``."""
     import jax.numpy as jnp
 
-    a = jnp.ones((n, n), dtype)
     f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    t = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        f(a).block_until_ready()
-        t.append(time.perf_counter() - t0)
-    return 2 * n ** 3 / min(t)
+
+    def make(n):
+        a = jnp.ones((n, n), dtype)
+        return lambda: f(a).block_until_ready()
+
+    return _square_matmul_peak(make)
+
+
+def torch_matmul_peak(dtype: str, cuda: bool) -> float:
+    """The same for torch's matmul (oneDNN / MKL on CPU, cuBLAS on GPU)."""
+    import torch
+
+    device = "cuda" if cuda else "cpu"
+
+    def make(n):
+        a = torch.ones((n, n), dtype=getattr(torch, dtype), device=device)
+
+        def call():
+            a @ a
+            if cuda:
+                torch.cuda.synchronize()
+        return call
+
+    with torch.inference_mode():
+        return _square_matmul_peak(make)
 
 
 def _flops(compiled) -> float | None:
@@ -254,7 +294,7 @@ def jax_marigold_dc(params, config, dtype: str, h: int, w: int, steps: int) -> t
 
     from ssd_jax import marigold
     from ssd_jax.model import SSDModel
-    from ssd_jax.runtime.memory import free_bytes, needed_bytes
+    from ssd_jax.runtime.memory import shortfall
 
     model = SSDModel(dataclasses.replace(config, scheduler=dc_scheduler()), dtype)
     schedule = marigold.schedule_for(model, steps, "marigold-dc")
@@ -262,8 +302,7 @@ def jax_marigold_dc(params, config, dtype: str, h: int, w: int, steps: int) -> t
     for remat in (False, True):
         fn = jax.jit(lambda p, r, n, s, v, remat=remat: marigold.predict_dc(model, p, r, n, s, v, schedule, remat=remat))
         compiled, info = compile_timed(fn, None, params, rgb, noise, sparse, valid)
-        need, free = needed_bytes(compiled), free_bytes(jax.devices()[0])
-        if need is None or free is None or need <= free:
+        if shortfall(compiled, jax.devices()[0]) is None:
             break
     info["d_remat"] = remat
     return Runner(f"jax marigold-dc {dtype}", lambda: jax.block_until_ready(compiled(params, rgb, noise, sparse, valid)),

@@ -26,6 +26,8 @@ import numpy as np
 from ssd_jax.runtime import cpu_process
 from ssd_jax.sizes import format_size, parse_size
 
+from . import host
+
 
 def late_fusion_params(unet: str, seed: int = 0):
     """Random late-fusion params (numpy; D_C from the random VAE) and config of the timing harness's architecture."""
@@ -105,12 +107,15 @@ def main(argv=None) -> int:
     names = ["late_fusion", *[v for v in names if v != "late_fusion"], "late_fusion"]
     rows = time_variants(args.unet, size, args.repeats, args.warmup, names)
     rows[-1]["variant"] = "late_fusion (again, last)"
-    print(f"\ntrain step, {format_size(size)}, batch 1, fp32, UNet {args.unet}, median of {args.repeats}")
+    record = host.cpu_record()
+    print(f"\ntrain step, {format_size(size)}, batch 1, fp32, UNet {args.unet}, median of {args.repeats}\n"
+          f"{host.describe(record)}")
     print("| variant | s per step | / late fusion | compile s |\n| --- | ---: | ---: | ---: |")
     for r in rows:
         print(f"| {r['variant']} | {r['median_s']:.3f} | {r['over_late_fusion']:.2f} | {r['compile_s']:.0f} |")
     if args.json:
-        args.json.write_text(json.dumps({"unet": args.unet, "size": format_size(size), "rows": rows}, indent=2))
+        args.json.write_text(json.dumps({"unet": args.unet, "size": format_size(size), "rows": rows, "host": record},
+                                        indent=2))
     return 0
 
 

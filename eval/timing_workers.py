@@ -63,6 +63,10 @@ def matmul_peak(state: dict, dtype: str) -> float:
     return tr.matmul_peak(dtype)
 
 
+def torch_matmul_peak(state: dict, dtype: str, cuda: bool) -> float:
+    return tr.torch_matmul_peak(dtype, cuda)
+
+
 def _save_leaves(tree: dict, folder: Path) -> None:
     """Each leaf of a nested param dict as ``folder/<key path>.npy`` (float32)."""
     for key, value in traverse_util.flatten_dict(tree, sep="/").items():
@@ -168,8 +172,8 @@ def drop_runners(state: dict) -> None:
     gc.collect()
 
 
-COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak, build_torch, torch_reference,
-                                    load_jax, drop_models,
+COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak, torch_matmul_peak, build_torch,
+                                    torch_reference, load_jax, drop_models,
                                     jax_forward, torch_forward, jax_marigold_dc, torch_marigold_dc, jax_train,
                                     torch_train, once, drop_runners)}
 

@@ -24,7 +24,7 @@ from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint, read_m
 from .configs import SAMPLING_OPTIONS, SSDConfig
 from .depth.interpolation import interpolate_batch
 from .model import METHODS, SSDModel
-from .runtime.memory import free_bytes, needed_bytes
+from .runtime import memory
 from .runtime.reading import pil_to_rgb, read_npy, read_rgb
 from .sizes import format_size
 from .variants import LATE_FUSION
@@ -201,32 +201,33 @@ class Pipeline:
         self.sampling = sampling or Sampling()
         if method == "marigold-dc":  # D's activations kept for its backward where they fit, else recomputed
             schedule = marigold.schedule_for(self.model, self.sampling.steps, method)
-            self._variants = [jax.jit(lambda params, rgb, noise, sparse, valid, crop, remat=remat: marigold.predict_dc(
+            self._forwards = [jax.jit(lambda params, rgb, noise, sparse, valid, crop, remat=remat: marigold.predict_dc(
                 self.model, params, rgb, noise, sparse, valid, schedule, crop, remat=remat), static_argnames=("crop",))
                 for remat in (False, True)]
         elif method in MULTISTEP:
             schedule, run = marigold.schedule_for(self.model, self.sampling.steps, method), MULTISTEP[method]
-            self._variants = [jax.jit(lambda params, rgb, noise, sparse, valid, crop: run(
+            self._forwards = [jax.jit(lambda params, rgb, noise, sparse, valid, crop: run(
                 self.model, params, rgb, noise, sparse, valid, schedule, crop), static_argnames=("crop",))]
         elif self.model.interpolates:  # C pre-completed on the host, passed as ``dense_proc``
-            self._variants = [jax.jit(lambda params, rgb, sparse_proc, valid_proc, sparse, valid, dense_proc, crop:
+            self._forwards = [jax.jit(lambda params, rgb, sparse_proc, valid_proc, sparse, valid, dense_proc, crop:
                                       self.model.predict(params, rgb, sparse_proc, valid_proc, sparse, valid, crop,
                                                          method, dense_proc), static_argnames=("crop",))]
         else:
-            self._variants = [jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))]
+            self._forwards = [jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))]
         self._compiled: dict = {}  # (input shapes, processing size) -> compiled forward
 
     def _compiled_for(self, args: tuple, size: tuple[int, int]):
-        """The forward compiled for these shapes: the first of ``_variants`` (fastest first) that
+        """The forward compiled for these shapes: the first of ``_forwards`` (fastest first) that
         fits in free memory."""
         key = (tuple(a.shape for a in args[1:]), size)
         if key not in self._compiled:
-            for variant in self._variants:
-                compiled = variant.lower(*args, crop=size).compile()
-                need, free = needed_bytes(compiled), free_bytes(jax.devices()[0])
-                if need is None or free is None or need <= free:
+            for forward in self._forwards:
+                compiled = forward.lower(*args, crop=size).compile()
+                short = memory.shortfall(compiled, jax.devices()[0])
+                if short is None:
                     break
             else:
+                need, free = short
                 raise InputError(f"at processing size {format_size(size)} the forward needs {need / 2**30:.1f} GiB "
                                  f"beyond the weights, and {free / 2**30:.1f} GiB are free: lower the processing "
                                  f"resolution (the default is {DEFAULT_PROCESSING_RESOLUTION})")

@@ -469,12 +469,11 @@ def test_converter_names_every_bad_file(tmp_path, capsys):
 
 
 def test_an_input_too_large_for_free_memory_is_refused_before_it_runs(setup, monkeypatch, caplog):
-    import ssd_jax.pipeline as pipeline_module
-    from ssd_jax.runtime.memory import free_bytes
+    from ssd_jax.runtime import memory
 
-    assert free_bytes(__import__("jax").devices()[0]) > 0
+    assert memory.free_bytes(__import__("jax").devices()[0]) > 0
     pipe = Pipeline.from_checkpoint(setup / "ckpt", processing_resolution=48)
-    monkeypatch.setattr(pipeline_module, "free_bytes", lambda device: 1000)
+    monkeypatch.setattr(memory, "free_bytes", lambda device: 1000)
     with pytest.raises(InputError, match=r"at processing size 48x32 the forward needs .* GiB beyond the weights"):
         pipe(np.zeros((32, 48, 3), np.uint8), _sparse(32, 48))
     monkeypatch.undo()
@@ -486,18 +485,18 @@ def test_an_input_too_large_for_free_memory_is_refused_before_it_runs(setup, mon
 def test_marigold_dc_recomputes_d_only_where_its_activations_do_not_fit(setup, monkeypatch):
     """The pipeline compiles the guided loop with D's activations kept, and only when that does not
     fit in free memory (here: a stand-in figure) with D rematerialised; both give the same map."""
-    import ssd_jax.pipeline as pipeline_module
     from ssd_jax.pipeline import Sampling
+    from ssd_jax.runtime import memory
 
     params, config = load_checkpoint(setup / "ckpt")
     image, sparse = np.full((32, 48, 3), 90, np.uint8), _sparse(32, 48)
-    real = pipeline_module.needed_bytes
+    real = memory.needed_bytes
 
     def predict(free: int):
         pipe = Pipeline(params, config, processing_resolution=48, method="marigold-dc", sampling=Sampling(steps=2))
         compiled = []
-        monkeypatch.setattr(pipeline_module, "needed_bytes", lambda c: compiled.append(c) or real(c))
-        monkeypatch.setattr(pipeline_module, "free_bytes", lambda device: free)
+        monkeypatch.setattr(memory, "needed_bytes", lambda c: compiled.append(c) or real(c))
+        monkeypatch.setattr(memory, "free_bytes", lambda device: free)
         return pipe(image, sparse), compiled
 
     fast, compiled = predict(2**50)

@@ -5,13 +5,14 @@ import json
 import numpy as np
 import pytest
 
+from eval.host import cpu_record, describe
 from eval.timing import main
 from eval.timing_workers import Worker, WorkerError, _load_leaves, _save_leaves
 
 pytestmark = pytest.mark.cli
 
 
-def test_timing_harness_writes_interleaved_figures(tmp_path):
+def test_timing_harness_writes_interleaved_figures(tmp_path, capsys):
     out = tmp_path / "timing.json"
     assert main(["--unet", "tiny", "--sizes", "32x32", "--warmup", "0", "--repeats", "2",
                  "--train", "--train-unet", "tiny", "--train-size", "32x32", "--second-process", "--json", str(out),
@@ -36,7 +37,14 @@ def test_timing_harness_writes_interleaved_figures(tmp_path):
     assert train["jax train float32"]["stats"]["median_s"] > 0 and train["jax train float32"]["ratio"] > 0
     sp = rep["second_process"]
     assert sp["first"]["compile_s"] > 0 and sp["second"]["compile_s"] >= 0 and sp["compile_ratio"] > 0
-    assert rep["machine"]["jax_conv_algorithm"] == "auto" and rep["machine"]["matmul_peak_tflops"]["float32"] > 0
+    assert rep["machine"]["jax_conv_algorithm"] == "auto"
+    peaks = rep["machine"]["matmul_peak_tflops"]
+    assert set(peaks) == {"XLA", "torch"} and peaks["XLA"]["float32"] > 0 and peaks["torch"]["float32"] > 0
+    # the host is recorded and named in every table printed
+    assert rep["machine"]["host"] == cpu_record() and rep["machine"]["host_line"].startswith("host: ")
+    printed = capsys.readouterr().out
+    tables = printed.count("median ms") + printed.count("compile, fresh cache vs second process")
+    assert tables == 3 and printed.count(rep["machine"]["host_line"]) == 1 + tables
 
 
 def test_one_process_mode_with_marigold_dc(tmp_path, capsys):
@@ -62,8 +70,18 @@ def test_one_process_mode_with_marigold_dc(tmp_path, capsys):
     assert row["jax_over_torch_dc_per_step"] == pytest.approx(jax_dc / torch_dc)
     printed = capsys.readouterr().out
     assert "runtime, seconds per image" in printed and "*(2)" in printed  # the projection is marked
+    assert printed.count(rep["machine"]["host_line"]) == 4  # at the start, SSD's, Marigold-DC's and the runtime table
     with pytest.raises(SystemExit, match="--methods takes"):
         main(["--methods", "ssd,marigold", "--json", str(tmp_path / "t.json")])
+
+
+def test_no_torch_leaves_no_torch_process_holding_the_weights(tmp_path):
+    out = tmp_path / "timing.json"
+    assert main(["--unet", "tiny", "--sizes", "32x32", "--warmup", "0", "--repeats", "1", "--no-torch",
+                 "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["machine"]["processes"] == "a JAX worker (the weights built by a torch process that exits)"
+    assert [r["runner"] for r in rep["forward"]] == ["jax float32"] and set(rep["machine"]["matmul_peak_tflops"]) == {"XLA"}
 
 
 def test_weights_round_trip_through_the_folder(tmp_path):
@@ -148,3 +166,31 @@ def test_dc_parts_are_each_timed(tmp_path):
     assert {f"jax {n}" for n in names} | {"jax D forward+backward, remat", "jax D forward+backward, no remat"} <= set(parts)
     assert {f"torch {lay} {n}" for lay in ("nchw", "channels_last") for n in (*names, "D forward+backward")} <= set(parts)
     assert all(v > 0 for v in parts.values()) and len(parts) == 13
+
+
+def test_host_record_reads_cpuinfo_and_caches(tmp_path):
+    """The host of a figure: model, cores, the ISA flags that decide the fast kernels, caches."""
+    flags = "fpu sse avx2 fma avx512f avx512_bf16 amx_tile"
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("".join(f"processor\t: {i}\nmodel name\t: Probe Xeon\nphysical id\t: 0\ncore id\t: {i // 2}\n"
+                               f"flags\t\t: {flags}\n\n" for i in range(4)))
+    for index, (level, kind, size, shared) in enumerate([(1, "Data", "48K", "0,2"), (1, "Instruction", "32K", "0,2"),
+                                                         (2, "Unified", "2048K", "0,2"), (3, "Unified", "105M", "0-3")]):
+        folder = tmp_path / "cpu" / "cpu0" / "cache" / f"index{index}"
+        folder.mkdir(parents=True)
+        for name, value in (("level", level), ("type", kind), ("size", size), ("shared_cpu_list", shared)):
+            (folder / name).write_text(f"{value}\n")
+    record = cpu_record(cpuinfo, tmp_path / "cpu")
+    assert record["model"] == "Probe Xeon" and record["logical_cpus"] == 4 and record["physical_cores"] == 2
+    assert record["isa"] == {"avx2": True, "fma": True, "avx512f": True, "avx512_vnni": False, "avx512_bf16": True,
+                             "amx_tile": True, "amx_bf16": False}
+    assert [(c["level"], c["type"], c["size_bytes"], c["shared_by"]) for c in record["caches"]] == [
+        (1, "Data", 48 * 2**10, 2), (1, "Instruction", 32 * 2**10, 2), (2, "Unified", 2 * 2**20, 2),
+        (3, "Unified", 105 * 2**20, 4)]
+    line = describe(record, {"XLA": {"float32": 0.22}, "torch": {"float32": 0.27, "bfloat16": 0.0003}})
+    assert line.startswith("host: Probe Xeon, ") and "(2 cores)" in line
+    assert "avx2 fma avx512f avx512_bf16 amx_tile, no avx512_vnni amx_bf16" in line
+    assert "L1d 48 KiB (shared by 2), L2 2 MiB (shared by 2), L3 105 MiB (shared by 4)" in line
+    assert "float32 matmul: XLA 220, torch 270 GFLOP/s; bfloat16 matmul: torch 0.3 GFLOP/s" in line
+    bare = cpu_record(tmp_path / "missing", tmp_path / "none")  # not Linux: what platform says, flags unknown
+    assert bare["isa"] == {} and bare["caches"] == [] and "ISA flags unknown" in describe(bare)

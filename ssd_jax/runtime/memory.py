@@ -40,3 +40,10 @@ def needed_bytes(compiled) -> int | None:
         return int(stats.temp_size_in_bytes) + int(stats.output_size_in_bytes)
     except Exception:  # memory_analysis is optional for backends
         return None
+
+
+def shortfall(compiled, device) -> tuple[int, int] | None:
+    """``(needed, free)`` bytes when ``compiled`` needs more beyond its arguments than ``device``
+    has free; None when it fits or either figure is unknown (then it is run and may still fail)."""
+    need, free = needed_bytes(compiled), free_bytes(device)
+    return None if need is None or free is None or need <= free else (need, free)
