@@ -93,8 +93,8 @@ def test_tiny_marigold_dc_matches_torch(tiny, steps, members):
     kept = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule, remat=False))
     kept_depth = kept(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))[0]
     assert float(np.abs(np.asarray(kept_depth[0]) - want).max() / np.abs(want).max()) <= 1e-4  # D's activations kept
-    if steps == 2:  # the guidance does work: without its updates the map is another one
-        still = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule,
-                                                                  lr_latent=0.0, lr_affine=0.0))
-        unguided = still(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))[0]
-        assert float(np.abs(np.asarray(unguided[0]) - want).max() / np.abs(want).max()) > 1e-3
+    # The guidance does work: without its updates the reference's map is another one (and JAX's
+    # equals the guided reference's above).
+    unguided = ref(to_nchw(rgb), torch.from_numpy(sparse[0]), to_nchw(noise[0]), steps, lr_latent=0.0,
+                   lr_affine=0.0).detach().numpy()
+    assert float(np.abs(unguided - want).max() / np.abs(want).max()) > 1e-3
