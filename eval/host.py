@@ -14,6 +14,7 @@ from pathlib import Path
 
 # The flags that decide which kernels XLA:CPU and oneDNN can use for fp32 and bf16.
 ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
+_UNITS = {"K": 2**10, "M": 2**20, "G": 2**30}
 
 
 def _cpuinfo_blocks(text: str) -> list[dict]:
@@ -31,18 +32,17 @@ def _cpuinfo_blocks(text: str) -> list[dict]:
 
 
 def _caches(cpu0: Path) -> list[dict]:
-    """CPU 0's caches: level, type, size (bytes), how many logical CPUs share each."""
+    """CPU 0's caches: level, type, size (bytes), how many logical CPUs share each (a cache whose
+    files are missing or unreadable is left out: the record is descriptive, never a reason to stop)."""
     out = []
     for index in sorted(cpu0.glob("cache/index*")):
         try:
-            level, kind, size = ((index / f).read_text().strip() for f in ("level", "type", "size"))
-            shared = (index / "shared_cpu_list").read_text().strip()
-        except OSError:
+            level, kind, size, shared = ((index / f).read_text().strip()
+                                         for f in ("level", "type", "size", "shared_cpu_list"))
+            size_bytes = int(size[:-1]) * _UNITS[size[-1]] if size[-1:] in _UNITS else int(size)
+            out.append({"level": int(level), "type": kind, "size_bytes": size_bytes, "shared_by": _count_cpus(shared)})
+        except (OSError, ValueError):
             continue
-        units = {"K": 2**10, "M": 2**20, "G": 2**30}
-        size_bytes = int(size[:-1]) * units[size[-1]] if size[-1:] in units else int(size)
-        out.append({"level": int(level), "type": kind, "size_bytes": size_bytes,
-                    "shared_by": _count_cpus(shared)})
     return out
 
 
@@ -76,24 +76,36 @@ def _size(n: int) -> str:
     return f"{n // 2**20} MiB" if n >= 2**20 and n % 2**20 == 0 else f"{n // 2**10} KiB"
 
 
-def describe(record: dict, matmul_tflops: dict | None = None) -> str:
-    """One line naming the host, e.g. ``host: AMD EPYC, 2 usable CPUs (2 cores); avx2 fma, no
+def _rate(tflops: float, unit: str) -> str:
+    value = tflops * (1e3 if unit == "GFLOP/s" else 1.0)
+    return f"{value:.0f}" if value >= 10 else f"{value:.2g}"
+
+
+def _peaks(matmul_tflops: dict, unit: str) -> list[str]:
+    """'float32 matmul: XLA 82, torch 151 GFLOP/s' per dtype, from {framework: {dtype: TFLOP/s}}."""
+    dtypes = dict.fromkeys(d for per in matmul_tflops.values() for d in per)
+    return [f"{dtype} matmul: " + ", ".join(f"{fw} {_rate(per[dtype], unit)}" for fw, per in matmul_tflops.items()
+                                           if dtype in per) + f" {unit}" for dtype in dtypes]
+
+
+def describe(record: dict, matmul_tflops: dict | None = None, device: str | None = None) -> str:
+    """One line naming the host, e.g. ``host: AMD EPYC, 2 usable CPUs of 2 (2 cores); avx2 fma, no
     avx512f avx512_vnni avx512_bf16 amx_tile amx_bf16; L1d 32 KiB, L2 512 KiB, L3 32 MiB (shared
-    by 2); float32 matmul: XLA 132, torch 166 GFLOP/s``. ``matmul_tflops``: {framework: {dtype:
-    TFLOP/s}}, printed in GFLOP/s."""
+    by 2); float32 matmul: XLA 82, torch 151 GFLOP/s``. ``matmul_tflops``: {framework: {dtype:
+    TFLOP/s}}, the CPU's in GFLOP/s, or with ``device`` (a GPU's name) that device's, in TFLOP/s."""
     isa = record.get("isa") or {}
-    have = " ".join(f for f, on in isa.items() if on) or "none of " + "/".join(ISA_FLAGS)
+    have = " ".join(f for f, on in isa.items() if on) or "none"
     lacks = " ".join(f for f, on in isa.items() if not on)
     cores = f" ({record['physical_cores']} cores)" if record.get("physical_cores") else ""
-    parts = [f"host: {record['model']}, {record['usable_cpus']} usable CPUs{cores}",
+    parts = [f"host: {record['model']}, {record['usable_cpus']} usable CPUs of {record['logical_cpus']}{cores}",
              have + (f", no {lacks}" if lacks else "") if isa else "ISA flags unknown"]
-    caches = [f"L{c['level']}{'d' if c['type'] == 'Data' else 'i' if c['type'] == 'Instruction' else ''} "
-              f"{_size(c['size_bytes'])}" + (f" (shared by {c['shared_by']})" if c["shared_by"] > 1 else "")
+    caches = [f"L{c['level']}{'d' if c['type'] == 'Data' else ''} {_size(c['size_bytes'])}"
+              + (f" (shared by {c['shared_by']})" if c["shared_by"] > 1 else "")
               for c in record.get("caches", []) if c["type"] != "Instruction"]
     if caches:
         parts.append(", ".join(caches))
-    dtypes = dict.fromkeys(d for per in (matmul_tflops or {}).values() for d in per)
-    for dtype in dtypes:
-        parts.append(f"{dtype} matmul: " + ", ".join(f"{fw} {per[dtype] * 1e3:.3g}" for fw, per in matmul_tflops.items()
-                                                    if dtype in per) + " GFLOP/s")
+    if device is None:
+        parts += _peaks(matmul_tflops or {}, "GFLOP/s")
+    else:
+        parts.append(f"device {device}" + (": " + ", ".join(_peaks(matmul_tflops, "TFLOP/s")) if matmul_tflops else ""))
     return "; ".join(parts)

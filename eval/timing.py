@@ -26,11 +26,11 @@ interleaved with SSD, and prints the runtime table: seconds per image of each, M
 steps (projected from ``--dc-steps`` where fewer are timed, marked), DC/SSD, and JAX/torch per
 guided step. Every table is printed with the host it ran on (``eval.host``: CPU model, cores, the
 ISA flags that decide the fast kernels, caches, XLA's and torch's measured matmul peaks), which
-the JSON's ``machine`` records too. Results go to stdout and ``--json``. On CPU the run re-executes itself once with the kept-heap
-malloc settings (``ssd_jax.runtime.host_malloc``) and, unless it times a backward (``--train``
-or Marigold-DC, which run faster with XLA's defaults), the YNNPACK fusion flags
-(``ssd_jax.runtime.xla_cpu_flags``); both workers inherit them, and the JSON's ``machine`` records
-them. ``SSD_JAX_DEFAULT_MALLOC=1`` and ``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
+the JSON's ``machine`` records too. Results go to stdout and ``--json``. On CPU the run
+re-executes itself once with the kept-heap malloc settings (``ssd_jax.runtime.host_malloc``) and,
+unless it times a backward (``--train`` or Marigold-DC, which run faster with XLA's defaults), the
+YNNPACK fusion flags (``ssd_jax.runtime.xla_cpu_flags``); both workers inherit them, and the
+JSON's ``machine`` records them. ``SSD_JAX_DEFAULT_MALLOC=1`` and ``SSD_JAX_DEFAULT_XLA_FLAGS=1`` time the defaults instead.
 """
 
 from __future__ import annotations
@@ -141,9 +141,9 @@ def _gb(x):
     return "n/a" if x is None else f"{x / 2**30:.2f}"
 
 
-def print_table(rows: list[dict], title: str, host: str) -> None:
-    """A table of timed runners under ``title`` and the ``host`` line (``eval.host.describe``)."""
-    print(f"\n{title}\n{host}")
+def print_table(rows: list[dict], title: str, host_line: str) -> None:
+    """A table of timed runners under ``title`` and the host line (``eval.host.describe``)."""
+    print(f"\n{title}\n{host_line}")
     head = ("setting", "runner", "median ms", "mean ms", "min-max ms", "img/s", "peak GiB", "TFLOP/img", "TFLOP/s",
             "JAX/torch")
     print(" | ".join(head))
@@ -194,10 +194,10 @@ def _s(x):
     return "" if x is None else (f"{x:.3f}" if x < 10 else f"{x:.1f}")
 
 
-def print_runtime(rows: list[dict], host: str) -> None:
+def print_runtime(rows: list[dict], host_line: str) -> None:
     """The runtime table: seconds per image, Marigold-DC at 50 steps (projected where marked)."""
     print("\nruntime, seconds per image (the paper's Table 3, RTX 4090: Marigold-DC 25 s, Marigold-SSD 0.38 s at "
-          f"640x480, 66x); Marigold-DC at 50 steps, * = projected from the steps timed (an upper bound)\n{host}")
+          f"640x480, 66x); Marigold-DC at 50 steps, * = projected from the steps timed (an upper bound)\n{host_line}")
     head = ("size", "dtype", "framework", "SSD mean", "SSD median", "DC s/step", "DC 50 mean", "DC 50 median", "DC/SSD",
             "DC XLA GiB", "DC device peak GiB", "worker peak RSS GiB", "JAX/torch DC per step")
     print(" | ".join(head))
@@ -305,19 +305,23 @@ def _env_pairs(items: list[str]) -> dict:
     return env
 
 
-def load_models(jax_worker, torch_worker, unet: str, cuda: bool, builder_env: dict | None = None) -> None:
+def load_models(jax_worker, torch_worker, unet: str, cuda: bool, builder_env: dict, keep_torch: bool = True) -> None:
     """The same random weights in both workers (through a temporary folder of .npy files).
-    ``torch_worker`` None (``--no-torch``): a torch process of its own builds them and exits, so
-    that no process holds the torch model while JAX runs (at 640x480 both do not fit in 24 GB)."""
+    ``torch_worker`` None (``--no-torch``): a torch process of its own (``builder_env`` added to
+    its environment) builds them and exits before JAX loads them, so that no process holds the
+    torch model while JAX runs (at 640x480 both do not fit in 24 GB); with one process for both
+    (``--one-process``), ``keep_torch=False`` drops the torch model after the load instead."""
     builder = torch_worker or timing_workers.Worker("torch", builder_env)
-    try:
-        with tempfile.TemporaryDirectory(prefix="ssd-jax-timing-") as folder:
-            target = None if jax_worker is builder else folder
+    with tempfile.TemporaryDirectory(prefix="ssd-jax-timing-") as folder:
+        target = None if jax_worker is builder else folder
+        try:
             config = builder.request("build_torch", unet, 0, target, cuda)
-            jax_worker.request("load_jax", target, config)
-    finally:
-        if torch_worker is None:
-            builder.close()
+        finally:
+            if torch_worker is None:
+                builder.close()
+        jax_worker.request("load_jax", target, config)
+    if builder is jax_worker and not keep_torch:
+        jax_worker.request("drop_torch_reference")
 
 
 def remote(worker, built: tuple[str, dict | None]) -> tuple[timing_workers.RemoteRunner, dict | None]:
@@ -405,6 +409,15 @@ def main(argv=None) -> int:
     return 0
 
 
+def _peak_labels(peaks: dict, machine: dict, gpu: bool) -> dict:
+    """The matmul peaks keyed as the host line names them: XLA's with the setting it ran under
+    (the YNN flags leave dots to XLA's own kernel, ~half YNNPACK's rate; on a GPU, JAX's default
+    precision runs fp32 dots in TF32 where the GPU has it, torch's default does not)."""
+    flags = machine.get("jax_worker_env", {}).get("XLA_FLAGS") or ""
+    xla = "XLA (default precision)" if gpu else "XLA (YNN flags)" if xla_cpu_flags.SETTING in flags else "XLA"
+    return {xla if framework == "XLA" else framework: per for framework, per in peaks.items()}
+
+
 def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     machine = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                "cpu_count": os.cpu_count(), "processes": "one" if args.one_process else "a JAX and a torch worker",
@@ -435,11 +448,8 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     if not args.no_torch:
         peaks["torch"] = {d: torch_worker.request("torch_matmul_peak", d, cuda) / 1e12 for d in dtypes}
     machine["matmul_peak_tflops"] = peaks
-    host_line = host.describe(machine["host"], peaks if cpu_mode else None)
-    if gpu:
-        host_line += f"; device {machine['device']}: " + ", ".join(
-            f"{d} matmul " + ", ".join(f"{fw} {per[d]:.1f}" for fw, per in peaks.items()) + " TFLOP/s" for d in dtypes)
-    machine["host_line"] = host_line
+    machine["host_line"] = host_line = host.describe(machine["host"], _peak_labels(peaks, machine, gpu),
+                                                     machine["device"] if gpu else None)
     print(f"device: {machine['device']} ({machine['jax_backend']}), {machine['processes']}\n{host_line}")
 
     def run(setting: str, batch: int, runners: list, info: dict | None) -> list[dict]:
@@ -449,7 +459,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
         return _collect(setting, batch, runners, info)
 
     if not args.no_forward:
-        load_models(jax_worker, torch_worker, args.unet, cuda, builder_env)
+        load_models(jax_worker, torch_worker, args.unet, cuda, builder_env, keep_torch=not args.no_torch)
         dc_steps = args.dc_steps or (DC_FULL_STEPS if gpu else 1)
         for (h, w) in sizes:
             for dtype in dtypes:
@@ -494,7 +504,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
             for worker in workers:  # what they freed stays in their heap (the kept-heap malloc): they exit
                 worker.close()
         else:
-            load_models(jax_worker, torch_worker, unet, cuda, builder_env)
+            load_models(jax_worker, torch_worker, unet, cuda, builder_env, keep_torch=not args.no_torch)
         b = args.train_batch
         fwd_layout = None  # torch's faster forward layout at this size, when measured
         for row in report["forward"]:

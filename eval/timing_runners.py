@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import resource
 import statistics
@@ -108,9 +109,10 @@ class Runner:
 
 def _square_matmul_peak(make, max_n: int = 4096, min_call_s: float = 0.25) -> float:
     """FLOP/s of an n x n @ n x n matmul, n doubling from 512 until one call takes ``min_call_s``
-    (or n reaches ``max_n``), then the best of 3 calls: a practical peak, in bounded time even where
-    a dtype falls back to slow kernels (torch's bf16 on a CPU without avx512_bf16: ~0.3 GFLOP/s).
-    ``make(n)`` returns a call that runs one matmul to completion."""
+    (or n reaches ``max_n``), then the best of 3 timings of k calls each, k such that a timing takes
+    ``min_call_s`` (k > 1 on a GPU, where one 4096 matmul takes ~1 ms): a practical peak, in bounded
+    time even where a dtype falls back to slow kernels (torch's bf16 on a CPU without avx512_bf16:
+    ~0.3 GFLOP/s). ``make(n)`` returns a call that runs one matmul to completion."""
     n = 512
     while True:
         call = make(n)
@@ -121,11 +123,13 @@ def _square_matmul_peak(make, max_n: int = 4096, min_call_s: float = 0.25) -> fl
         if first >= min_call_s or n >= max_n:
             break
         n *= 2
-    times = [first]
-    for _ in range(2):
+    k = max(1, math.ceil(min_call_s / max(first, 1e-9)))
+    times = []
+    for _ in range(3):
         t0 = time.perf_counter()
-        call()
-        times.append(time.perf_counter() - t0)
+        for _ in range(k):
+            call()
+        times.append((time.perf_counter() - t0) / k)
     return 2 * n ** 3 / min(times)
 
 

@@ -122,6 +122,12 @@ def load_jax(state: dict, folder: str | None, config) -> None:
     gc.collect()
 
 
+def drop_torch_reference(state: dict) -> None:
+    """The torch model out of this process (``--no-torch --one-process``: JAX runs alone)."""
+    state.pop("ref", None)
+    gc.collect()
+
+
 def drop_models(state: dict) -> None:
     for key in ("ref", "params", "flax_params", "runners"):
         state.pop(key, None)
@@ -173,7 +179,7 @@ def drop_runners(state: dict) -> None:
 
 
 COMMANDS = {f.__name__: f for f in (configure_jax, configure_torch, matmul_peak, torch_matmul_peak, build_torch,
-                                    torch_reference, load_jax, drop_models,
+                                    torch_reference, load_jax, drop_torch_reference, drop_models,
                                     jax_forward, torch_forward, jax_marigold_dc, torch_marigold_dc, jax_train,
                                     torch_train, once, drop_runners)}
 

@@ -45,10 +45,11 @@ def _compile_cache(tmp_path_factory):
 
 def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (``-n 2 --dist loadgroup``), the full-size tests run one after another on
-    one worker: two full-size models at once would not fit in this machine's memory. The rest run
-    longest kind first: the command-line tests (subprocesses, up to minutes each), then the parity
-    tests, then the unit tests, which fill both workers' ends of the run evenly (in file order, a
-    4-minute CLI test could start last while the other worker sat idle)."""
+    one worker: two full-size models at once would not fit in this machine's memory (xdist starts
+    that group first, its scope holding the most tests). The rest run longest kind first: the
+    command-line tests (subprocesses, up to minutes each), then the parity tests, then the unit
+    tests, which fill both workers' ends of the run evenly (in file order, a 4-minute CLI test
+    could start last while the other worker sat idle)."""
     for item in items:
         if item.get_closest_marker("slow"):
             item.add_marker(pytest.mark.xdist_group("full-size"))

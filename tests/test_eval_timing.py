@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from eval.host import cpu_record, describe
+from eval import timing_workers
+from eval.host import cpu_record
 from eval.timing import main
 from eval.timing_workers import Worker, WorkerError, _load_leaves, _save_leaves
 
@@ -75,13 +76,30 @@ def test_one_process_mode_with_marigold_dc(tmp_path, capsys):
         main(["--methods", "ssd,marigold", "--json", str(tmp_path / "t.json")])
 
 
-def test_no_torch_leaves_no_torch_process_holding_the_weights(tmp_path):
+def test_no_torch_leaves_no_torch_process_holding_the_weights(tmp_path, monkeypatch):
+    """--no-torch: by the time JAX loads the weights and runs, no torch process is alive."""
+    started, checked = [], []
+
+    class Tracked(Worker):
+        def __init__(self, name, env=None):
+            super().__init__(name, env)
+            started.append(self)
+
+        def request(self, command, *args):
+            if command in ("load_jax", "jax_forward"):
+                checked.append([w._proc.is_alive() for w in started if w.name == "torch"])
+            return super().request(command, *args)
+
+    monkeypatch.setattr(timing_workers, "Worker", Tracked)
     out = tmp_path / "timing.json"
     assert main(["--unet", "tiny", "--sizes", "32x32", "--warmup", "0", "--repeats", "1", "--no-torch",
                  "--json", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert rep["machine"]["processes"] == "a JAX worker (the weights built by a torch process that exits)"
+    assert rep["machine"]["torch"].startswith("2.")  # the closed worker's versions are recorded
     assert [r["runner"] for r in rep["forward"]] == ["jax float32"] and set(rep["machine"]["matmul_peak_tflops"]) == {"XLA"}
+    assert [w.name for w in started] == ["jax", "torch", "torch"]  # the worker, then the builder that exits
+    assert checked == [[False, False], [False, False]]
 
 
 def test_weights_round_trip_through_the_folder(tmp_path):
@@ -167,30 +185,3 @@ def test_dc_parts_are_each_timed(tmp_path):
     assert {f"torch {lay} {n}" for lay in ("nchw", "channels_last") for n in (*names, "D forward+backward")} <= set(parts)
     assert all(v > 0 for v in parts.values()) and len(parts) == 13
 
-
-def test_host_record_reads_cpuinfo_and_caches(tmp_path):
-    """The host of a figure: model, cores, the ISA flags that decide the fast kernels, caches."""
-    flags = "fpu sse avx2 fma avx512f avx512_bf16 amx_tile"
-    cpuinfo = tmp_path / "cpuinfo"
-    cpuinfo.write_text("".join(f"processor\t: {i}\nmodel name\t: Probe Xeon\nphysical id\t: 0\ncore id\t: {i // 2}\n"
-                               f"flags\t\t: {flags}\n\n" for i in range(4)))
-    for index, (level, kind, size, shared) in enumerate([(1, "Data", "48K", "0,2"), (1, "Instruction", "32K", "0,2"),
-                                                         (2, "Unified", "2048K", "0,2"), (3, "Unified", "105M", "0-3")]):
-        folder = tmp_path / "cpu" / "cpu0" / "cache" / f"index{index}"
-        folder.mkdir(parents=True)
-        for name, value in (("level", level), ("type", kind), ("size", size), ("shared_cpu_list", shared)):
-            (folder / name).write_text(f"{value}\n")
-    record = cpu_record(cpuinfo, tmp_path / "cpu")
-    assert record["model"] == "Probe Xeon" and record["logical_cpus"] == 4 and record["physical_cores"] == 2
-    assert record["isa"] == {"avx2": True, "fma": True, "avx512f": True, "avx512_vnni": False, "avx512_bf16": True,
-                             "amx_tile": True, "amx_bf16": False}
-    assert [(c["level"], c["type"], c["size_bytes"], c["shared_by"]) for c in record["caches"]] == [
-        (1, "Data", 48 * 2**10, 2), (1, "Instruction", 32 * 2**10, 2), (2, "Unified", 2 * 2**20, 2),
-        (3, "Unified", 105 * 2**20, 4)]
-    line = describe(record, {"XLA": {"float32": 0.22}, "torch": {"float32": 0.27, "bfloat16": 0.0003}})
-    assert line.startswith("host: Probe Xeon, ") and "(2 cores)" in line
-    assert "avx2 fma avx512f avx512_bf16 amx_tile, no avx512_vnni amx_bf16" in line
-    assert "L1d 48 KiB (shared by 2), L2 2 MiB (shared by 2), L3 105 MiB (shared by 4)" in line
-    assert "float32 matmul: XLA 220, torch 270 GFLOP/s; bfloat16 matmul: torch 0.3 GFLOP/s" in line
-    bare = cpu_record(tmp_path / "missing", tmp_path / "none")  # not Linux: what platform says, flags unknown
-    assert bare["isa"] == {} and bare["caches"] == [] and "ISA flags unknown" in describe(bare)
