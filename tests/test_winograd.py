@@ -90,6 +90,21 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
         conv(16, 3, algorithm="fft")
 
 
+def test_auto_on_cpu_takes_f4_from_48_tiles():
+    """``auto`` on CPU: F4 on maps of at least 48 4x4 tiles (32x24, a 256x192 image's first latent
+    level: 8 x 6 tiles) with >= 64 channels; 16x12 (12 tiles) and 32x20 (40 tiles) go to im2col."""
+    def path(h, w, c):
+        x = jnp.zeros((1, h, w, c))
+        layer = conv(c, 3)
+        jaxpr = str(jax.make_jaxpr(lambda p: layer.apply(p, x))(layer.init(jax.random.PRNGKey(0), x)))
+        return "winograd" if "custom_vjp_call" in jaxpr else "im2col" if "concatenate" in jaxpr else "direct"
+
+    assert (conv_dispatch.WINOGRAD_MIN_CHANNELS, conv_dispatch.WINOGRAD_MIN_TILES) == (64, 48)
+    assert path(32, 24, 320) == path(24, 32, 320) == path(29, 21, 256) == "winograd"  # 8 x 6 tiles (29x21: partial)
+    assert path(16, 12, 640) == path(32, 20, 320) == "im2col"  # 12 and 40 tiles
+    assert path(32, 24, 32) == "direct"  # too few channels for either
+
+
 def test_a_built_model_keeps_its_algorithm():
     """The algorithm is a field of the model, fixed when it is built: the default changed later
     (set_conv_algorithm, a scope) does not reach a model already built, traced or not."""

@@ -5,7 +5,8 @@
 ``nn.Conv`` (``conv_general_dilated_cls``), so each conv module carries its algorithm (the
 modules' ``conv_algorithm`` field, fixed when the module is built and so part of every traced
 function). Under ``auto`` on CPU it takes the Winograd path (:mod:`ssd_jax.ops.winograd`) for the
-large 3x3 stride-1 float32 convolutions, a plain matmul for 1x1 convolutions (XLA:CPU's 1x1 conv
+large 3x3 stride-1 float32 convolutions (at least ``WINOGRAD_MIN_CHANNELS`` input channels, maps of
+at least ``WINOGRAD_MIN_TILES`` 4x4 tiles), a plain matmul for 1x1 convolutions (XLA:CPU's 1x1 conv
 kernel-gradient runs ~25x slower than its forward; the matmul's is as fast), im2col
 (:mod:`ssd_jax.ops.im2col`) for the other convs on maps of at most 32x32 px with >= 256 channels,
 and the direct convolution for everything else, so params and results keep their shapes and names.
@@ -90,6 +91,11 @@ def _rewrites_enabled(algorithm: str) -> bool:
     return algorithm != "auto" or jax.default_backend() == "cpu"
 
 
+WINOGRAD_MIN_CHANNELS = 64  # ``auto`` on CPU: F(4x4, 3x3) for 3x3 convs with this many input channels ...
+WINOGRAD_MIN_TILES = 48  # ... on maps of at least this many 4x4 output tiles (a 32x24 map: 48); on fewer
+# tiles the transformed kernel is read for too little work (measured: docs/performance.md)
+
+
 def _tile(x_shape, kernel_shape, algorithm: str) -> int | None:
     """The Winograd tile for this conv under ``algorithm``, or None for the direct conv."""
     if not _rewrites_enabled(algorithm):
@@ -98,7 +104,7 @@ def _tile(x_shape, kernel_shape, algorithm: str) -> int | None:
         return int(algorithm[-1])
     # auto on CPU: for convs big enough to gain
     _, h, w, c = x_shape
-    if c < 64 or h * w < 32 * 32:
+    if c < WINOGRAD_MIN_CHANNELS or -(-h // 4) * -(-w // 4) < WINOGRAD_MIN_TILES:
         return None
     return 4
 
