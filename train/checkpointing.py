@@ -68,6 +68,14 @@ class _HideNoSpace(logging.Filter):
         return not (_no_space(error) or "No space left on device" in record.getMessage())
 
 
+@jax.jit
+def _all_finite(leaves: list) -> jax.Array:
+    """Whether every element of the float arrays ``leaves`` is finite: one compiled program for the
+    whole state (checked eagerly, leaf by leaf, it was two small programs per leaf shape, ~85 for
+    the demo model, each compiled or loaded from the cache: ~8 s of the first save)."""
+    return jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))
+
+
 class TrainCheckpoints:
     def __init__(self, directory: str | Path, keep: int):
         self.directory = Path(directory).resolve()
@@ -82,7 +90,7 @@ class TrainCheckpoints:
         a step is written to a temporary folder first) and for a state holding NaN or inf (a
         diverged run: saving it would rotate a good checkpoint out)."""
         leaves = [x for x in jax.tree_util.tree_leaves(state) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
-        if leaves and not bool(jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))):
+        if leaves and not bool(_all_finite(leaves)):
             raise TrainCheckpointError(f"the training state at step {step} holds NaN or inf (the run diverged?): not "
                                        f"saved; the older checkpoints in {self.directory} are kept")
         quiet, absl_log = _HideNoSpace(), logging.getLogger("absl")
