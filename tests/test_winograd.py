@@ -92,17 +92,27 @@ def test_dispatch_through_the_flax_conv_keeps_params_and_falls_back():
 
 def test_auto_on_cpu_takes_f4_from_48_tiles():
     """``auto`` on CPU: F4 on maps of at least 48 4x4 tiles (32x24, a 256x192 image's first latent
-    level: 8 x 6 tiles) with >= 64 channels; 16x12 (12 tiles) and 32x20 (40 tiles) go to im2col."""
-    def path(h, w, c):
-        x = jnp.zeros((1, h, w, c))
-        layer = conv(c, 3)
-        jaxpr = str(jax.make_jaxpr(lambda p: layer.apply(p, x))(layer.init(jax.random.PRNGKey(0), x)))
-        return "winograd" if "custom_vjp_call" in jaxpr else "im2col" if "concatenate" in jaxpr else "direct"
+    level: 8 x 6 tiles) with >= 64 channels; 16x12 (12 tiles) and 32x20 (40 tiles) at >= 256
+    channels go to im2col, and with fewer channels to the direct conv."""
+    def algorithm_taken(h, w, c):
+        x = jax.ShapeDtypeStruct((1, h, w, c), jnp.float32)
+        layer = conv(8, 3, algorithm="auto")
+        params = jax.eval_shape(layer.init, jax.random.PRNGKey(0), x)
+        jaxpr = str(jax.make_jaxpr(layer.apply)(params, x))
+        ops = {op: op in jaxpr for op in ("custom_vjp_call", "concatenate", "dot_general", "conv_general_dilated")}
+        if ops["custom_vjp_call"] and not ops["conv_general_dilated"]:
+            return "winograd"
+        if ops["concatenate"] and ops["dot_general"] and not ops["conv_general_dilated"]:
+            return "im2col"
+        if ops["conv_general_dilated"] and not ops["dot_general"]:
+            return "direct"
+        return f"unexpected: {ops}"
 
     assert (conv_dispatch.WINOGRAD_MIN_CHANNELS, conv_dispatch.WINOGRAD_MIN_TILES) == (64, 48)
-    assert path(32, 24, 320) == path(24, 32, 320) == path(29, 21, 256) == "winograd"  # 8 x 6 tiles (29x21: partial)
-    assert path(16, 12, 640) == path(32, 20, 320) == "im2col"  # 12 and 40 tiles
-    assert path(32, 24, 32) == "direct"  # too few channels for either
+    assert algorithm_taken(32, 24, 320) == algorithm_taken(24, 32, 320) == "winograd"  # 8 x 6 tiles
+    assert algorithm_taken(29, 21, 256) == algorithm_taken(32, 24, 64) == "winograd"  # partial tiles; 64 channels
+    assert algorithm_taken(16, 12, 640) == algorithm_taken(32, 20, 320) == "im2col"  # 12 and 40 tiles
+    assert algorithm_taken(32, 20, 128) == algorithm_taken(32, 24, 32) == "direct"  # 40 tiles; too few channels
 
 
 def test_a_built_model_keeps_its_algorithm():

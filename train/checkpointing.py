@@ -70,9 +70,8 @@ class _HideNoSpace(logging.Filter):
 
 @jax.jit
 def _all_finite(leaves: list) -> jax.Array:
-    """Whether every element of the float arrays ``leaves`` is finite: one compiled program for the
-    whole state (checked eagerly, leaf by leaf, it was two small programs per leaf shape, ~85 for
-    the demo model, each compiled or loaded from the cache: ~8 s of the first save)."""
+    """Whether every element of the float arrays ``leaves`` (a non-empty list) is finite: one
+    compiled program for the whole state, not two small ones per leaf shape."""
     return jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))
 
 

@@ -91,9 +91,11 @@ def _rewrites_enabled(algorithm: str) -> bool:
     return algorithm != "auto" or jax.default_backend() == "cpu"
 
 
-WINOGRAD_MIN_CHANNELS = 64  # ``auto`` on CPU: F(4x4, 3x3) for 3x3 convs with this many input channels ...
-WINOGRAD_MIN_TILES = 48  # ... on maps of at least this many 4x4 output tiles (a 32x24 map: 48); on fewer
-# tiles the transformed kernel is read for too little work (measured: docs/performance.md)
+# ``auto`` on CPU: F(4x4, 3x3) for 3x3 convs with at least this many input channels, on maps of at
+# least this many 4x4 output tiles (a 32x24 map: 48); on fewer tiles the transformed kernel is read
+# for too little work (docs/performance.md).
+WINOGRAD_MIN_CHANNELS = 64
+WINOGRAD_MIN_TILES = 48
 
 
 def _tile(x_shape, kernel_shape, algorithm: str) -> int | None:
@@ -104,7 +106,8 @@ def _tile(x_shape, kernel_shape, algorithm: str) -> int | None:
         return int(algorithm[-1])
     # auto on CPU: for convs big enough to gain
     _, h, w, c = x_shape
-    if c < WINOGRAD_MIN_CHANNELS or -(-h // 4) * -(-w // 4) < WINOGRAD_MIN_TILES:
+    tiles = -(-h // 4) * -(-w // 4)
+    if c < WINOGRAD_MIN_CHANNELS or tiles < WINOGRAD_MIN_TILES:
         return None
     return 4
 
