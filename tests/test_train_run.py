@@ -1,4 +1,4 @@
-"""train.run: exact resume after SIGKILL, data-parallel equivalence, config overrides."""
+"""train.run: exact resume after SIGKILL and SIGTERM, data-parallel equivalence, config overrides."""
 
 import json
 import os
@@ -109,35 +109,65 @@ def test_mask_variant_trains_exports_and_an_old_run_resumes_as_it(tmp_path, capl
     session.ckpts.close()
 
 
-def test_resume_after_sigkill_is_exact(tmp_path):
+def _wait_for(proc, ready, what):
+    deadline = time.time() + 600
+    while not ready() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, f"the run ended before {what}: " + proc.communicate()[0]
+
+
+def _logged_steps(workdir):
+    metrics = workdir / "metrics.jsonl"
+    lines = metrics.read_text().splitlines() if metrics.is_file() else []
+    return [json.loads(x)["step"] for x in lines if x.endswith("}")]
+
+
+def test_resume_after_sigkill_and_sigterm_is_exact(tmp_path):
+    """One run killed (SIGKILL) after its first checkpoint, resumed, stopped (SIGTERM) mid-way,
+    resumed again: its final state equals an uninterrupted run's, bit for bit."""
     synth = tmp_path / "synthetic"
-    common = ["steps=24", "save_every=12", f"synthetic_dir={synth}"]
+    common = ["steps=36", "save_every=12", f"synthetic_dir={synth}"]
     full = _run(tmp_path / "full", *common)
     assert full.returncode == 0, full.stdout + full.stderr
     assert "held-out, trained" in full.stdout
 
-    proc = _run(tmp_path / "killed", *common, wait=False)
-    ckpt = tmp_path / "killed" / "checkpoints" / "12"
-    deadline = time.time() + 600
-    while not (ckpt / "_CHECKPOINT_METADATA").exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
+    run = tmp_path / "killed"
+    proc = _run(run, *common, wait=False)
+    ckpt = run / "checkpoints" / "12"
+    _wait_for(proc, lambda: (ckpt / "_CHECKPOINT_METADATA").exists(), "its first checkpoint")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert ckpt.is_dir(), "the first run did not reach its first checkpoint"
-    assert not (tmp_path / "killed" / "checkpoints" / "24").exists(), "killed too late to test resume"
+    assert not (run / "checkpoints" / "24").exists(), "killed too late to test resume"
 
-    resumed = _run(tmp_path / "killed", *common)
+    # Resumed from 12, SIGTERM once it has logged a later step. Rows the killed run logged after
+    # 12 are dropped first (the file replaced): until then they do not count.
+    metrics = run / "metrics.jsonl"
+    dropped_none, inode = max(_logged_steps(run), default=0) <= 12, metrics.stat().st_ino
+    proc = _run(run, *common, wait=False)
+    _wait_for(proc, lambda: (dropped_none or metrics.stat().st_ino != inode) and max(_logged_steps(run), default=0) > 12,
+              "a step after the resume was logged")
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=600)
+    assert "resuming from step 12" in out and "differs" not in out, out
+    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in out, out
+    stopped = int(out.split("stopped at step ")[1].split(";")[0])
+    assert f"stopped at step {stopped}; rerun the same command to resume" in out and 12 < stopped < 36
+    state, _ = _restore(run, stopped)
+    assert int(state["step"]) == stopped
+
+    resumed = _run(run, *common)
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
-    assert "resuming from step 12" in resumed.stdout
+    assert f"resuming from step {stopped}" in resumed.stdout
     assert "differs" not in resumed.stdout + resumed.stderr
-    assert (tmp_path / "killed" / "predictions.png").is_file()  # the initial examples were kept
-    logged = [json.loads(x)["step"] for x in (tmp_path / "killed" / "metrics.jsonl").read_text().splitlines()]
-    assert logged == sorted(set(logged)), logged  # no step logged twice
+    assert (run / "predictions.png").is_file()  # the initial examples were kept
+    logged = _logged_steps(run)
+    assert logged == sorted(set(logged)) and logged[-1] == 36, logged  # no step logged twice
     again = _run(tmp_path / "full", *common)  # a finished run
-    assert again.returncode == 0 and "is finished (step 24 of 24): nothing to do" in again.stdout, again.stdout
+    assert again.returncode == 0 and "is finished (step 36 of 36): nothing to do" in again.stdout, again.stdout
 
-    a_state, a_data = _restore(tmp_path / "full", 24)
-    b_state, b_data = _restore(tmp_path / "killed", 24)
+    a_state, a_data = _restore(tmp_path / "full", 36)
+    b_state, b_data = _restore(run, 36)
     assert a_data == b_data
     for x, y in zip(_leaves(a_state), _leaves(b_state), strict=True):
         np.testing.assert_array_equal(x, y)
@@ -257,22 +287,6 @@ def test_a_signal_before_the_training_steps_is_one_line_too(tmp_path, capsys, mo
     assert "stopped before a checkpoint of the step reached was saved (while setting up" in out.out
     assert "rerun the same command to resume" in out.out and "Traceback" not in out.out + out.err
     assert signal.getsignal(signal.SIGTERM) is before  # the handler is put back
-
-
-def test_sigterm_saves_the_step_reached_and_says_how_to_resume(tmp_path):
-    proc = _run(tmp_path / "w", "steps=400", "save_every=1000", f"synthetic_dir={tmp_path / 's'}", wait=False)
-    metrics = tmp_path / "w" / "metrics.jsonl"
-    deadline = time.time() + 600
-    while not (metrics.is_file() and metrics.read_text().strip()) and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 128 + signal.SIGTERM, out
-    assert "Traceback" not in out
-    step = int(out.split("stopped at step ")[1].split(";")[0])
-    assert f"stopped at step {step}; rerun the same command to resume" in out and 5 <= step < 400
-    state, _ = _restore(tmp_path / "w", step)
-    assert int(state["step"]) == step
 
 
 def test_an_unreadable_latest_checkpoint_is_set_aside_and_the_previous_one_used(tmp_path, caplog):
