@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 from ssd_jax.runtime import hosts
@@ -68,11 +69,17 @@ class _HideNoSpace(logging.Filter):
         return not (_no_space(error) or "No space left on device" in record.getMessage())
 
 
-@jax.jit
-def _all_finite(leaves: list) -> jax.Array:
-    """Whether every element of the float arrays ``leaves`` (a non-empty list) is finite: one
-    compiled program for the whole state, not two small ones per leaf shape."""
-    return jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))
+def _all_finite(leaves: list) -> bool:
+    """Whether every element of the float arrays ``leaves`` is finite, read on the host: each
+    process reads one copy of each shard it holds (CPU arrays in place), then the processes
+    agree. One jitted reduction over the state would compile a kernel per leaf: 47 s on a cold
+    cache for the demo's 1,912 leaves, at every save of a run whose state has a new shape."""
+    def pieces(x):
+        if not isinstance(x, jax.Array):
+            return [np.asarray(x)]
+        return [np.asarray(s.data) for s in x.addressable_shards if s.replica_id == 0]
+
+    return hosts.all_agree(all(bool(np.isfinite(p).all()) for x in leaves for p in pieces(x)))
 
 
 class TrainCheckpoints:
@@ -89,7 +96,7 @@ class TrainCheckpoints:
         a step is written to a temporary folder first) and for a state holding NaN or inf (a
         diverged run: saving it would rotate a good checkpoint out)."""
         leaves = [x for x in jax.tree_util.tree_leaves(state) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
-        if leaves and not bool(_all_finite(leaves)):
+        if not _all_finite(leaves):
             raise TrainCheckpointError(f"the training state at step {step} holds NaN or inf (the run diverged?): not "
                                        f"saved; the older checkpoints in {self.directory} are kept")
         quiet, absl_log = _HideNoSpace(), logging.getLogger("absl")

@@ -20,3 +20,13 @@ def barrier(name: str) -> None:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(f"ssd_jax {name}")
+
+
+def all_agree(flag: bool) -> bool:
+    """Whether ``flag`` holds on every process (``flag`` itself on one host)."""
+    if jax.process_count() > 1:
+        import numpy as np
+        from jax.experimental import multihost_utils
+
+        return bool(np.all(multihost_utils.process_allgather(np.asarray(flag))))
+    return flag
