@@ -388,6 +388,28 @@ def test_config_errors_are_named_and_an_identical_resume_differs_in_nothing():
     assert config_differences(stored, apply_overrides(cfg, ["steps=5"])) == ["steps: 20000 -> 5"]
 
 
+FINITE_SCRIPT = textwrap.dedent("""
+    import jax, numpy as np
+    from jax.sharding import NamedSharding, PartitionSpec as P
+    from train.checkpointing import _all_finite
+    mesh = jax.make_mesh((2,), ("data",))
+    good = np.arange(8, dtype=np.float32)
+    bad = good.copy()
+    bad[7] = np.nan  # on the second device's shard
+    split, copies = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
+    print(_all_finite([jax.device_put(good, split), jax.device_put(good, copies)]),
+          _all_finite([jax.device_put(bad, split)]), _all_finite([jax.device_put(bad, copies)]))
+""")
+
+
+def test_the_finite_check_reads_every_shard():
+    """Sharded and replicated over two devices: a NaN on either device's piece is seen."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", FINITE_SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["True", "False", "False"], out.stdout
+
+
 def test_a_full_disk_is_named_and_the_older_checkpoint_stays(tmp_path, monkeypatch):
     import errno
 
