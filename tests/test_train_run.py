@@ -114,6 +114,7 @@ def _wait_for(proc, ready, what):
     while not ready() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     assert proc.poll() is None, f"the run ended before {what}: " + proc.communicate()[0]
+    assert ready(), f"no {what} in 600 s"
 
 
 def _logged_steps(workdir):
@@ -153,6 +154,7 @@ def test_resume_after_sigkill_and_sigterm_is_exact(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in out, out
     stopped = int(out.split("stopped at step ")[1].split(";")[0])
     assert f"stopped at step {stopped}; rerun the same command to resume" in out and 12 < stopped < 36
+    assert stopped % 12, "stopped on a periodic save: the save on SIGTERM went untested"
     state, _ = _restore(run, stopped)
     assert int(state["step"]) == stopped
 
@@ -161,7 +163,7 @@ def test_resume_after_sigkill_and_sigterm_is_exact(tmp_path):
     assert f"resuming from step {stopped}" in resumed.stdout
     assert "differs" not in resumed.stdout + resumed.stderr
     assert (run / "predictions.png").is_file()  # the initial examples were kept
-    logged = _logged_steps(run)
+    logged = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]  # every row whole
     assert logged == sorted(set(logged)) and logged[-1] == 36, logged  # no step logged twice
     again = _run(tmp_path / "full", *common)  # a finished run
     assert again.returncode == 0 and "is finished (step 36 of 36): nothing to do" in again.stdout, again.stdout
@@ -394,11 +396,12 @@ FINITE_SCRIPT = textwrap.dedent("""
     from train.checkpointing import _all_finite
     mesh = jax.make_mesh((2,), ("data",))
     good = np.arange(8, dtype=np.float32)
-    bad = good.copy()
-    bad[7] = np.nan  # on the second device's shard
+    first, second = good.copy(), good.copy()
+    first[0] = second[7] = np.nan  # on the first device's shard, on the second's
     split, copies = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
     print(_all_finite([jax.device_put(good, split), jax.device_put(good, copies)]),
-          _all_finite([jax.device_put(bad, split)]), _all_finite([jax.device_put(bad, copies)]))
+          _all_finite([jax.device_put(first, split)]), _all_finite([jax.device_put(second, split)]),
+          _all_finite([jax.device_put(second, copies)]))
 """)
 
 
@@ -407,7 +410,7 @@ def test_the_finite_check_reads_every_shard():
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
     out = subprocess.run([sys.executable, "-c", FINITE_SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["True", "False", "False"], out.stdout
+    assert out.stdout.split() == ["True", "False", "False", "False"], out.stdout
 
 
 def test_a_full_disk_is_named_and_the_older_checkpoint_stays(tmp_path, monkeypatch):
