@@ -74,11 +74,13 @@ def _all_finite(leaves: list) -> bool:
     process reads one copy of each shard it holds (CPU arrays in place), then the processes
     agree. One jitted reduction over the state would compile a kernel per leaf: 47 s on a cold
     cache for the demo's 1,912 leaves, at every save of a run whose state has a new shape."""
-    shards = [s.data for x in leaves if isinstance(x, jax.Array) for s in x.addressable_shards if s.replica_id == 0]
-    for shard in shards:
-        shard.copy_to_host_async()  # a GPU's copies overlap; on CPU nothing to do
-    pieces = [*shards, *(x for x in leaves if not isinstance(x, jax.Array))]
-    return hosts.all_agree(all(bool(np.isfinite(np.asarray(p)).all()) for p in pieces))
+    def pieces(x):  # one at a time: a GPU's state is not copied to host memory whole
+        if not isinstance(x, jax.Array):
+            yield x
+        else:
+            yield from (s.data for s in x.addressable_shards if s.replica_id == 0)
+
+    return hosts.all_agree(all(bool(np.isfinite(np.asarray(p)).all()) for x in leaves for p in pieces(x)))
 
 
 class TrainCheckpoints:
