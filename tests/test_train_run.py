@@ -28,6 +28,12 @@ def _run(workdir, *extra, wait=True):
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def _two_cpu_devices() -> dict:
+    """This environment with two CPU devices (the suite's XLA_FLAGS kept)."""
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    return {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+
+
 def _restore(workdir, step):
     import orbax.checkpoint as ocp
 
@@ -260,7 +266,7 @@ DP_SCRIPT = textwrap.dedent("""
 
 
 def test_data_parallel_step_equals_single_device(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = _two_cpu_devices()
     r = subprocess.run([sys.executable, "-c", DP_SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     res = json.loads(r.stdout.split("DP ", 1)[1])
@@ -407,7 +413,7 @@ FINITE_SCRIPT = textwrap.dedent("""
 
 def test_the_finite_check_reads_every_shard():
     """Sharded and replicated over two devices: a NaN on either device's piece is seen."""
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu"}
+    env = _two_cpu_devices()
     out = subprocess.run([sys.executable, "-c", FINITE_SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["True", "False", "False", "False"], out.stdout
