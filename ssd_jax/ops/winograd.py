@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.ad_checkpoint import checkpoint_name
 
 # Transform matrices (B^T, G, A^T) for F(m x m, 3 x 3), interpolation points 0, +-1, (+-2), inf.
 _MATRICES = {
@@ -109,10 +110,14 @@ def _transform_2d(matrix: np.ndarray, x: jax.Array) -> jax.Array:
     return _stack_combine(matrix, _taps(_stack_combine(matrix, _taps(x, 0), 0), 1), 1)
 
 
+KERNEL_NAME = "winograd_kernel"  # the ``checkpoint_name`` of every F4 conv's transformed kernel
+
+
 def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
     """``G k G^T`` per (Cin, Cout): ``[3, 3, Cin, Cout]`` -> ``[(m + 2)^2, Cin, Cout]``, as unrolled
     sums of the taps, rows then columns (an einsum here costs a transpose of the kernel)."""
-    return _transform_2d(_MATRICES[m][1], kernel).reshape(-1, *kernel.shape[2:])
+    with jax.named_scope("winograd_kernel_transform"):
+        return _transform_2d(_MATRICES[m][1], kernel).reshape(-1, *kernel.shape[2:])
 
 
 def _input_transform(x: jax.Array, m: int) -> tuple[jax.Array, int, int]:
@@ -156,11 +161,16 @@ def _interleave(grid: list[list[jax.Array]]) -> jax.Array:
 
 def winograd_conv3x3(x: jax.Array, kernel: jax.Array, m: int = 4) -> jax.Array:
     """``[B, H, W, Cin]`` * ``[3, 3, Cin, Cout]`` (stride 1, zero padding 1) -> ``[B, H, W, Cout]``."""
+    return _winograd_from_transformed(x, kernel_transform(kernel, m), m)
+
+
+def _winograd_from_transformed(x: jax.Array, transformed: jax.Array, m: int) -> jax.Array:
+    """:func:`winograd_conv3x3` with the kernel already transformed, ``[(m + 2)^2, Cin, Cout]``."""
     at = _MATRICES[m][2]
     a = m + 2
     b, h, w, _ = x.shape
     v, nh, nw = _input_transform(x, m)
-    prod = jnp.einsum("tpc,tcd->tpd", v, kernel_transform(kernel, m)).reshape(a, a, b, nh, nw, -1)
+    prod = jnp.einsum("tpc,tcd->tpd", v, transformed).reshape(a, a, b, nh, nw, -1)
     tiles = _transform_2d(at, prod)  # [m, m, B, nh, nw, Cout]: output pixel (m P + i, m Q + j) at [i, j, :, P, Q]
     return tiles.transpose(2, 3, 0, 4, 1, 5).reshape(b, m * nh, m * nw, -1)[:, :h, :w]
 
@@ -169,38 +179,75 @@ def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int 
     """``(dx, dkernel)`` of ``winograd_conv3x3(x, kernel, m)`` for the output cotangent ``dy``
     ``[B, H, W, Cout]``, written out: each transform's transpose (rows then columns), the output tiles as a reshape and
     ``_untile``."""
-    bt, g, at = _MATRICES[m]
+    dx, dtransformed = _winograd_vjp_transformed(x, kernel_transform(kernel, m), dy, m)
+    a = m + 2
+    dkernel = _transform_2d(_MATRICES[m][1].T, dtransformed.reshape(a, a, *kernel.shape[2:]))
+    return dx, dkernel.astype(kernel.dtype)
+
+
+def _winograd_vjp_transformed(x: jax.Array, transformed: jax.Array, dy: jax.Array, m: int) -> tuple[jax.Array, jax.Array]:
+    """``(dx, dtransformed [(m + 2)^2, Cin, Cout])`` of :func:`_winograd_from_transformed`."""
+    bt, _, at = _MATRICES[m]
     a = m + 2
     b, h, w, c = x.shape
     v, nh, nw = _input_transform(x, m)
     dyp = jnp.pad(dy, ((0, 0), (0, m * nh - h), (0, m * nw - w), (0, 0))).reshape(b, nh, m, nw, m, -1)
     drows = _stack_combine(at.T, _taps(dyp, 2), 0)  # [a, B, nh, nw, m, Cout]
     dprod = _stack_combine(at.T, _taps(drows, 4), 1).reshape(a * a, b * nh * nw, -1)
-    dv = jnp.einsum("tpd,tcd->tpc", dprod, kernel_transform(kernel, m)).reshape(a, a, b, nh, nw, c)
+    dv = jnp.einsum("tpd,tcd->tpc", dprod, transformed).reshape(a, a, b, nh, nw, c)
     dd = _transform_2d(bt.T, dv)
-    dkernel = _transform_2d(g.T, jnp.einsum("tpc,tpd->tcd", v, dprod).reshape(a, a, c, -1))
-    return _untile([_taps(row, 0) for row in _taps(dd, 0)], m, h, w), dkernel.astype(kernel.dtype)
+    dtransformed = jnp.einsum("tpc,tpd->tcd", v, dprod).astype(transformed.dtype)
+    return _untile([_taps(row, 0) for row in _taps(dd, 0)], m, h, w), dtransformed
 
 
-@jax.custom_vjp
 def winograd_conv3x3_f4(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """F(4x4, 3x3) forward, with its backward written out (``winograd_conv3x3_vjp``, m = 4): the
+    """F(4x4, 3x3) with its backward written out (``winograd_conv3x3_vjp``'s steps, m = 4): the
     same gradient as autodiff of these transforms, ~10% faster through XLA:CPU (see ``_untile``).
+
+    The transformed kernel ``G k G^T`` is computed outside the conv and is what its backward keeps
+    (not ``k``), named :data:`KERNEL_NAME` (``jax.ad_checkpoint.checkpoint_name``): a function of
+    the weights alone, so XLA computes it once before a loop over the same weights (Marigold-DC's
+    guided steps), and a rematerialised block that saves the name
+    (``ssd_jax.models.layers.remat_if``) does not recompute it for its backward.
 
     With XLA's default YNNPACK fusions, which every back-propagating entry point runs with
     (``ssd_jax.runtime.xla_cpu_flags``), F4's backward is the faster one: D's forward + backward at
     a 24x32 latent took 5.2 s against 6.0 s with F2's (4.5 against 5.2 s without remat). Under the
     YNN flags (XLA's own dots) F4's ran ~2x slower than F2's.
     """
-    return winograd_conv3x3(x, kernel, 4)
+    return _f4_transformed(x, checkpoint_name(_kernel_transform_f4(kernel), KERNEL_NAME))
 
 
-def _f4_fwd(x, kernel):
-    return winograd_conv3x3(x, kernel, 4), (x, kernel)
+@jax.custom_vjp
+def _kernel_transform_f4(kernel: jax.Array) -> jax.Array:
+    """:func:`kernel_transform` at m = 4, its transpose ``G^T dK G`` written out as the backward."""
+    return kernel_transform(kernel, 4)
+
+
+def _kernel_transform_f4_fwd(kernel):
+    return kernel_transform(kernel, 4), kernel.shape
+
+
+def _kernel_transform_f4_bwd(shape, ct):
+    return (_transform_2d(_MATRICES[4][1].T, ct.reshape(6, 6, *shape[2:])),)
+
+
+_kernel_transform_f4.defvjp(_kernel_transform_f4_fwd, _kernel_transform_f4_bwd)
+
+
+@jax.custom_vjp
+def _f4_transformed(x: jax.Array, transformed: jax.Array) -> jax.Array:
+    """F(4x4, 3x3) of ``x`` ``[B, H, W, Cin]`` with a transformed kernel ``[36, Cin, Cout]``."""
+    return _winograd_from_transformed(x, transformed, 4)
+
+
+def _f4_fwd(x, transformed):
+    return _winograd_from_transformed(x, transformed, 4), (x, transformed)
 
 
 def _f4_bwd(residuals, dy):
-    return winograd_conv3x3_vjp(*residuals, dy, 4)
+    x, transformed = residuals
+    return _winograd_vjp_transformed(x, transformed, dy, 4)
 
 
-winograd_conv3x3_f4.defvjp(_f4_fwd, _f4_bwd)
+_f4_transformed.defvjp(_f4_fwd, _f4_bwd)
