@@ -1,5 +1,7 @@
 """Winograd 3x3 convolutions equal the direct convolution (values and gradients); dispatch rules."""
 
+import re
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -181,15 +183,38 @@ def test_each_transform_pass_is_one_fusion_on_cpu():
     assert entry_fusions(both) <= 21 and instructions(both) <= 700  # F4's backward: 16 untiling phases (658)
 
 
+def _computations(hlo: str) -> dict[str, list[str]]:
+    """The optimised HLO's computations by name (``ENTRY`` for the entry), each a list of its lines."""
+    out, name = {}, None
+    for line in hlo.splitlines():
+        head = re.match(r"(ENTRY )?(%[\w.\-]+) .*\{$", line)
+        if head:
+            name = "ENTRY" if head.group(1) else head.group(2)
+            out[name] = []
+        elif line.startswith("}"):
+            name = None
+        elif name:
+            out[name].append(line)
+    return out
+
+
 def _transforms_in_loop_and_before(hlo: str) -> tuple[int, int]:
-    """Fusions computing a Winograd kernel transform (its named scope) in the while loop's body and
-    in the entry computation."""
-    body = hlo.index("\n%" + hlo.split("body=%", 1)[1].split(",", 1)[0].split(" ", 1)[0] + " ")
-    body_text = hlo[body:hlo.index("\n}", body)]
-    entry_text = hlo[hlo.index("\nENTRY"):]
-    count = lambda text: sum(" fusion(" in line and "winograd_kernel_transform" in line  # noqa: E731
-                             for line in text.splitlines())
-    return count(body_text), count(entry_text)
+    """Instructions computing a Winograd kernel transform (its named scope; sums, products, stacks,
+    fusions; a free bitcast of a transform made before the loop is not one) in the while loops'
+    bodies and every computation they call, fused or not, and fusions of it in the entry."""
+    comps = _computations(hlo)
+    scope = "winograd_kernel_transform"
+    seen, todo = set(), re.findall(r"body=(%[\w.\-]+)", hlo)
+    assert todo, "no while loop"
+    while todo:
+        name = todo.pop()
+        if name not in seen:
+            seen.add(name)
+            todo += [c for line in comps[name] for c in re.findall(r"(?:calls|to_apply|body|condition)=(%[\w.\-]+)", line)]
+    computing = re.compile(r" (add|subtract|multiply|concatenate|fusion)\(")
+    in_loop = sum(scope in line and bool(computing.search(line)) for name in seen for line in comps[name])
+    before = sum(" fusion(" in line and scope in line for line in comps["ENTRY"])
+    return in_loop, before
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's loop-invariant code motion")

@@ -225,11 +225,11 @@ def _kernel_transform_f4(kernel: jax.Array) -> jax.Array:
 
 
 def _kernel_transform_f4_fwd(kernel):
-    return kernel_transform(kernel, 4), kernel.shape
+    return kernel_transform(kernel, 4), None
 
 
-def _kernel_transform_f4_bwd(shape, ct):
-    return (_transform_2d(_MATRICES[4][1].T, ct.reshape(6, 6, *shape[2:])),)
+def _kernel_transform_f4_bwd(_, ct):
+    return (_transform_2d(_MATRICES[4][1].T, ct.reshape(6, 6, *ct.shape[1:])),)
 
 
 _kernel_transform_f4.defvjp(_kernel_transform_f4_fwd, _kernel_transform_f4_bwd)
