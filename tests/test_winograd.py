@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from ssd_jax.models.layers import ResnetBlock2D, conv, remat_if
+from ssd_jax.models.layers import ResnetBlock2D, conv
 from ssd_jax.ops import conv_dispatch, winograd
 
 
@@ -218,25 +218,20 @@ def _transforms_in_loop_and_before(hlo: str) -> tuple[int, int]:
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's loop-invariant code motion")
-@pytest.mark.parametrize("remat", [False, True])
-def test_kernel_transforms_are_computed_once_before_a_loop_over_fixed_weights(remat):
+def test_kernel_transforms_are_computed_once_before_a_loop_over_fixed_weights():
     """Marigold-DC's guided loop back-propagates through fixed weights at every step: a block's
-    F4 kernel transforms depend on the weights alone, so XLA computes them before the loop, also
-    in a rematerialised block (which keeps them, ``remat_if``'s policy; without it the backward
-    recomputed them inside the loop), and the values equal the plain block's."""
+    F4 kernel transforms depend on the weights alone, so XLA computes them before the loop, for
+    the forward and the backward (which keeps the forward's), and none inside it."""
     x = jnp.asarray(np.random.default_rng(6).standard_normal((1, 16, 16, 64)), jnp.float32)
     block = ResnetBlock2D(64, 8, 1e-6, conv_algorithm="winograd4")
     params = block.init(jax.random.PRNGKey(0), x)
-    looped = remat_if(ResnetBlock2D, remat)(64, 8, 1e-6, conv_algorithm="winograd4")
 
-    def steps(p, x0, module):
-        grad = jax.grad(lambda x: jnp.sum(jnp.square(module.apply(p, x))))
+    def steps(p, x0):
+        grad = jax.grad(lambda x: jnp.sum(jnp.square(block.apply(p, x))))
         return lax.fori_loop(0, 3, lambda i, x: x - 1e-3 * grad(x), x0)
 
-    run = jax.jit(lambda p, x0: steps(p, x0, looped))
-    in_loop, before = _transforms_in_loop_and_before(run.lower(params, x).compile().as_text())
+    in_loop, before = _transforms_in_loop_and_before(jax.jit(steps).lower(params, x).compile().as_text())
     assert in_loop == 0 and before >= 2, (in_loop, before)  # conv1's and conv2's
-    assert rel(run(params, x), jax.jit(lambda p, x0: steps(p, x0, block))(params, x)) < 1e-6
 
 
 def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..ops import conv_dispatch, winograd
+from ..ops import conv_dispatch
 
 Dtype = Any
 
@@ -58,16 +58,9 @@ class GroupNorm(nn.Module):
         return y.astype(self.dtype)
 
 
-_KEEP_WEIGHT_TRANSFORMS = jax.checkpoint_policies.save_only_these_names(winograd.KERNEL_NAME)
-
-
 def remat_if(cls, flag: bool):
-    """``nn.remat(cls)`` (recompute the block's activations in the backward pass) when ``flag``.
-    The block keeps its convs' Winograd-transformed kernels (``ssd_jax.ops.winograd.KERNEL_NAME``):
-    they are functions of the weights alone, so keeping them costs no activation memory beyond the
-    transforms themselves, and in Marigold-DC's loop over fixed weights they are then computed
-    once before it, not at every step."""
-    return nn.remat(cls, policy=_KEEP_WEIGHT_TRANSFORMS) if flag else cls
+    """``nn.remat(cls)`` (recompute the block's activations in the backward pass) when ``flag``."""
+    return nn.remat(cls) if flag else cls
 
 
 def conv(features: int, kernel: int = 3, stride: int = 1, padding: int | str | None = None,

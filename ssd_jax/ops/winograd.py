@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax.ad_checkpoint import checkpoint_name
 
 # Transform matrices (B^T, G, A^T) for F(m x m, 3 x 3), interpolation points 0, +-1, (+-2), inf.
 _MATRICES = {
@@ -108,9 +107,6 @@ def _taps(x: jax.Array, axis: int) -> list[jax.Array]:
 def _transform_2d(matrix: np.ndarray, x: jax.Array) -> jax.Array:
     """``M X M^T`` over the first two axes of ``x``: axis 0, then axis 1 (two fused passes)."""
     return _stack_combine(matrix, _taps(_stack_combine(matrix, _taps(x, 0), 0), 1), 1)
-
-
-KERNEL_NAME = "winograd_kernel"  # the ``checkpoint_name`` of every F4 conv's transformed kernel
 
 
 def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
@@ -205,17 +201,16 @@ def winograd_conv3x3_f4(x: jax.Array, kernel: jax.Array) -> jax.Array:
     same gradient as autodiff of these transforms, ~10% faster through XLA:CPU (see ``_untile``).
 
     The transformed kernel ``G k G^T`` is computed outside the conv and is what its backward keeps
-    (not ``k``), named :data:`KERNEL_NAME` (``jax.ad_checkpoint.checkpoint_name``): a function of
-    the weights alone, so XLA computes it once before a loop over the same weights (Marigold-DC's
-    guided steps), and a rematerialised block that saves the name
-    (``ssd_jax.models.layers.remat_if``) does not recompute it for its backward.
+    (not ``k``), so the backward does not transform the kernel again. It depends on the weights
+    alone: in a loop over fixed weights (Marigold-DC's guided steps) XLA computes it once, before
+    the loop, unless a rematerialised block recomputes it (docs/baselines.md).
 
     With XLA's default YNNPACK fusions, which every back-propagating entry point runs with
     (``ssd_jax.runtime.xla_cpu_flags``), F4's backward is the faster one: D's forward + backward at
     a 24x32 latent took 5.2 s against 6.0 s with F2's (4.5 against 5.2 s without remat). Under the
     YNN flags (XLA's own dots) F4's ran ~2x slower than F2's.
     """
-    return _f4_transformed(x, checkpoint_name(_kernel_transform_f4(kernel), KERNEL_NAME))
+    return _f4_transformed(x, _kernel_transform_f4(kernel))
 
 
 @jax.custom_vjp
