@@ -116,6 +116,12 @@ def kernel_transform(kernel: jax.Array, m: int) -> jax.Array:
         return _transform_2d(_MATRICES[m][1], kernel).reshape(-1, *kernel.shape[2:])
 
 
+def _kernel_transform_transpose(dtransformed: jax.Array, m: int) -> jax.Array:
+    """The transpose of :func:`kernel_transform`, ``G^T dK G``: ``[(m + 2)^2, Cin, Cout]`` ->
+    ``[3, 3, Cin, Cout]`` (the kernel's gradient from the transformed kernel's)."""
+    return _transform_2d(_MATRICES[m][1].T, dtransformed.reshape(m + 2, m + 2, *dtransformed.shape[1:]))
+
+
 def _input_transform(x: jax.Array, m: int) -> tuple[jax.Array, int, int]:
     """``B^T d B`` on the overlapping ``(m + 2) x (m + 2)`` tiles at stride ``m`` of zero-padded
     ``x`` ``[B, H, W, C]``: ``([(m + 2)^2, B * nh * nw, C], nh, nw)``. Rows then columns, each pass
@@ -176,9 +182,7 @@ def winograd_conv3x3_vjp(x: jax.Array, kernel: jax.Array, dy: jax.Array, m: int 
     ``[B, H, W, Cout]``, written out: each transform's transpose (rows then columns), the output tiles as a reshape and
     ``_untile``."""
     dx, dtransformed = _winograd_vjp_transformed(x, kernel_transform(kernel, m), dy, m)
-    a = m + 2
-    dkernel = _transform_2d(_MATRICES[m][1].T, dtransformed.reshape(a, a, *kernel.shape[2:]))
-    return dx, dkernel.astype(kernel.dtype)
+    return dx, _kernel_transform_transpose(dtransformed, m).astype(kernel.dtype)
 
 
 def _winograd_vjp_transformed(x: jax.Array, transformed: jax.Array, dy: jax.Array, m: int) -> tuple[jax.Array, jax.Array]:
@@ -215,7 +219,7 @@ def winograd_conv3x3_f4(x: jax.Array, kernel: jax.Array) -> jax.Array:
 
 @jax.custom_vjp
 def _kernel_transform_f4(kernel: jax.Array) -> jax.Array:
-    """:func:`kernel_transform` at m = 4, its transpose ``G^T dK G`` written out as the backward."""
+    """:func:`kernel_transform` at m = 4, with :func:`_kernel_transform_transpose` as the backward."""
     return kernel_transform(kernel, 4)
 
 
@@ -224,7 +228,7 @@ def _kernel_transform_f4_fwd(kernel):
 
 
 def _kernel_transform_f4_bwd(_, ct):
-    return (_transform_2d(_MATRICES[4][1].T, ct.reshape(6, 6, *ct.shape[1:])),)
+    return (_kernel_transform_transpose(ct, 4),)
 
 
 _kernel_transform_f4.defvjp(_kernel_transform_f4_fwd, _kernel_transform_f4_bwd)
