@@ -54,6 +54,17 @@ def to_flax_layout(path: tuple[str, ...], w: np.ndarray) -> np.ndarray:
     return w
 
 
+def torch_shape(path: tuple[str, ...], shape: tuple[int, ...]) -> tuple[int, ...]:
+    """The torch layout's shape of a Flax param of ``shape`` (nothing allocated: a config may
+    claim a shape far too large to hold)."""
+    shape = tuple(shape)
+    if path[-1] == "kernel" and len(shape) == 4:
+        return (shape[3], shape[2], shape[0], shape[1])
+    if path[-1] == "kernel" and len(shape) == 2:
+        return shape[::-1]
+    return shape
+
+
 def to_torch_layout(path: tuple[str, ...], w: np.ndarray) -> np.ndarray:
     if path[-1] == "kernel":
         if w.ndim == 4:
@@ -108,8 +119,7 @@ def torch_to_flax(state: Mapping[str, Any], target: Mapping, what: str = "checkp
         w = to_flax_layout(path, w)
         want = tuple(flat_target[path].shape)
         if tuple(w.shape) != want:
-            misshaped.append(f"{src}: checkpoint {tuple(to_torch_layout(path, w).shape)}, "
-                             f"model {tuple(to_torch_layout(path, np.empty(want, np.int8)).shape)}")
+            misshaped.append(f"{src}: checkpoint {tuple(to_torch_layout(path, w).shape)}, model {torch_shape(path, want)}")
             continue
         if dtype is not None and w.dtype != dtype:
             w = w.astype(dtype)

@@ -13,7 +13,6 @@ Version 1 checkpoints (written before the 3-channel condition) load as the mask 
 
 from __future__ import annotations
 
-import json
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
@@ -26,6 +25,7 @@ from .models.conditional_decoder import has_condition_mask
 from .params import inference_param_shapes, missing_groups
 from .runtime import hosts
 from .runtime.folders import publish_folder, recover, staging_path
+from .runtime.reading import read_json_object
 from .variants import LATE_FUSION, groups
 
 FORMAT, VERSION = "ssd-jax", 2
@@ -86,17 +86,16 @@ def read_meta(path: str | Path) -> dict:
         if path.is_dir() and (path / "unet").is_dir():
             hint = " (it looks like a diffusers folder: convert it first with `python -m convert --src DIR --out CKPT`)"
         raise CheckpointError(f"{path} is not an ssd-jax checkpoint{hint}")
-    try:
-        meta = json.loads(meta_file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{meta_file} is corrupt: {e}") from None
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"{meta_file} is corrupt: a JSON {type(meta).__name__}, not an object")
+    meta = read_json_object(meta_file, CheckpointError, "checkpoint meta")
     if meta.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a checkpoint of format {meta.get('format')!r}, not {FORMAT!r}")
     if meta.get("version") not in READABLE_VERSIONS:
         raise CheckpointError(f"{path} has checkpoint version {meta.get('version')}, this ssd-jax reads "
                               f"{', '.join(map(str, READABLE_VERSIONS))}")
+    if not isinstance(meta.get("config"), dict):
+        raise CheckpointError(f"{meta_file}: 'config' is not an object")
+    if "decoder_is_vae" in meta and not isinstance(meta["decoder_is_vae"], bool):
+        raise CheckpointError(f"{meta_file}: decoder_is_vae must be true or false, got {meta['decoder_is_vae']!r}")
     if meta["version"] == 1:
         meta["config"] = {**meta["config"], "condition_mask": True}
     return meta

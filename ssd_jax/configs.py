@@ -61,12 +61,31 @@ def _parse(cls, raw: Mapping[str, Any], fixed: Mapping[str, tuple], class_name: 
 
 
 def _typed(cls, kwargs: Mapping[str, Any], what: str):
-    """``cls(**kwargs)`` after checking each value against its field's annotation."""
+    """``cls(**kwargs)`` after checking each value against its field's annotation; every number
+    must be finite (JSON's ``NaN`` and ``Infinity`` parse as floats)."""
     types = {f.name: f.type for f in dataclasses.fields(cls)}
     for key, value in kwargs.items():
         if not _is_a(value, str(types[key])):
             raise ConfigError(f"{what} config option {key}={value!r} is not a {types[key]}")
+        for v in value if isinstance(value, tuple) else (value,):
+            if isinstance(v, float) and not np.isfinite(v):
+                raise ConfigError(f"{what} config option {key}={value!r} is not a finite number")
     return cls(**kwargs)
+
+
+def _check_bounds(config, bounds: Mapping[str, int], what: str, blocks: int = 8) -> None:
+    """Every int in these fields is at most its bound, and there are at most ``blocks`` blocks:
+    a config file is untrusted, and a size it claims is checked before anything is built from it
+    (Stable Diffusion's largest value of each is far below its bound)."""
+    for name, bound in bounds.items():
+        value = getattr(config, name)
+        for v in (value if isinstance(value, (tuple, list)) else (value,)):
+            if isinstance(v, int) and not isinstance(v, bool) and v > bound:
+                raise ConfigError(f"{what} config option {name}={value!r} is out of range: ssd_jax builds models with "
+                                  f"{name} up to {bound}")
+    n = len(config.block_out_channels)
+    if not 1 <= n <= blocks:
+        raise ConfigError(f"{what} config option block_out_channels has {n} blocks; ssd_jax builds 1 to {blocks}")
 
 
 def _check_positive(config, names: tuple[str, ...], what: str) -> None:
@@ -139,6 +158,10 @@ class VAEConfig:
     def __post_init__(self):
         _check_positive(self, ("in_channels", "out_channels", "block_out_channels", "layers_per_block", "latent_channels",
                                "norm_num_groups"), "VAE")
+        _check_bounds(self, {"in_channels": 64, "out_channels": 64, "block_out_channels": 4096, "layers_per_block": 16,
+                             "latent_channels": 64, "norm_num_groups": 1024}, "VAE")
+        if not self.scaling_factor > 0:
+            raise ConfigError(f"VAE config option scaling_factor={self.scaling_factor!r} must be > 0 (SD2: 0.18215)")
         n = len(self.block_out_channels)
         if any(t != "DownEncoderBlock2D" for t in self.down_block_types):
             raise ConfigError(f"VAE down_block_types {self.down_block_types} not implemented (only DownEncoderBlock2D)")
@@ -227,6 +250,12 @@ class UNetConfig:
         _check_positive(self, ("in_channels", "out_channels", "block_out_channels", "layers_per_block", "norm_num_groups",
                                "cross_attention_dim", "transformer_layers_per_block", "attention_head_dim",
                                "conv_in_kernel", "conv_out_kernel"), "UNet")
+        _check_bounds(self, {"in_channels": 64, "out_channels": 64, "block_out_channels": 8192, "layers_per_block": 16,
+                             "norm_num_groups": 1024, "cross_attention_dim": 8192, "transformer_layers_per_block": 16,
+                             "attention_head_dim": 1024, "conv_in_kernel": 7, "conv_out_kernel": 7,
+                             "freq_shift": 10_000}, "UNet")
+        if not self.norm_eps > 0:
+            raise ConfigError(f"UNet config option norm_eps={self.norm_eps!r} must be > 0")
         n = len(self.block_out_channels)
         if len(self.down_block_types) != n or len(self.up_block_types) != n:
             raise ConfigError("UNet down/up_block_types must have one entry per block_out_channels")
@@ -306,6 +335,7 @@ def load_config(path: str | Path) -> VAEConfig | UNetConfig:
 # steps, ``v_prediction``; the single step runs at t = 999 from x_T = 0).
 
 PREDICTION_TYPES = ("v_prediction", "epsilon", "sample")
+MAX_TRAIN_TIMESTEPS = 100_000  # Stable Diffusion and Marigold: 1000
 TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 # The options multi-step sampling reads; a checkpoint written before they were kept lacks them.
 SAMPLING_OPTIONS = ("timestep_spacing", "steps_offset", "set_alpha_to_one", "clip_sample", "clip_sample_range",
@@ -338,6 +368,16 @@ class SchedulerConfig:
     thresholding: bool = False
 
     def __post_init__(self):
+        if not 1 <= self.num_train_timesteps <= MAX_TRAIN_TIMESTEPS:
+            raise ConfigError(f"scheduler num_train_timesteps={self.num_train_timesteps!r} is out of range "
+                              f"[1, {MAX_TRAIN_TIMESTEPS}] (Marigold: 1000)")
+        if not 0 < self.beta_start <= self.beta_end < 1:
+            raise ConfigError(f"scheduler betas must satisfy 0 < beta_start <= beta_end < 1, got beta_start="
+                              f"{self.beta_start!r}, beta_end={self.beta_end!r} (Marigold: 0.00085, 0.012)")
+        if not 0 <= self.steps_offset < self.num_train_timesteps:
+            raise ConfigError(f"scheduler steps_offset={self.steps_offset!r} is outside [0, num_train_timesteps)")
+        if not self.clip_sample_range > 0:
+            raise ConfigError(f"scheduler clip_sample_range={self.clip_sample_range!r} must be > 0")
         if self.timestep_spacing not in TIMESTEP_SPACINGS:
             raise ConfigError(f"scheduler timestep_spacing={self.timestep_spacing!r} is not supported "
                               f"(supported: {', '.join(TIMESTEP_SPACINGS)})")
@@ -427,14 +467,22 @@ class SSDConfig:
     def from_dict(cls, d: Mapping[str, Any]) -> SSDConfig:
         """``condition_mask`` absent (configs written before the 3-channel condition): True;
         ``variant`` absent (written before the ablation variants): late fusion."""
+        if not isinstance(d, Mapping):
+            raise ConfigError(f"a model config must be a JSON object, got a {type(d).__name__}")
         mask = d.get("condition_mask", True)
         if not isinstance(mask, bool):
             raise ConfigError(f"condition_mask must be true or false, got {mask!r}")
         variant = d.get("variant", "late_fusion")
         if not isinstance(variant, str):
             raise ConfigError(f"variant must be a string, got {variant!r}")
+        for key in ("vae", "unet", "scheduler"):
+            if not isinstance(d.get(key), Mapping):
+                raise ConfigError(f"{key} must be a JSON object, got {d.get(key)!r:.60}")
+        timestep = d.get("timestep")
+        if isinstance(timestep, bool) or not isinstance(timestep, int):
+            raise ConfigError(f"timestep must be an integer, got {timestep!r}")
         return cls(VAEConfig.from_diffusers(d["vae"]), UNetConfig.from_diffusers(d["unet"]),
-                   SchedulerConfig.from_diffusers(d["scheduler"]), int(d["timestep"]), mask, variant)
+                   SchedulerConfig.from_diffusers(d["scheduler"]), timestep, mask, variant)
 
     @property
     def text_embedding_dim(self) -> int:

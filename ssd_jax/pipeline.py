@@ -66,7 +66,10 @@ def prepare_image(image: Any) -> np.ndarray:
     if isinstance(image, (str, Path)):
         image = read_rgb(image, InputError, "image file")
     elif hasattr(image, "convert") and hasattr(image, "mode"):  # PIL
-        image = pil_to_rgb(image)
+        try:
+            image = pil_to_rgb(image)
+        except ValueError as e:
+            raise InputError(f"image: {e}") from None
     arr = np.asarray(image)
     if arr.ndim == 2:
         arr = np.repeat(arr[..., None], 3, axis=-1)

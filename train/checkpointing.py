@@ -22,7 +22,14 @@ import orbax.checkpoint as ocp
 
 from ssd_jax.runtime import hosts
 
+from .config import TrainConfig, config_differences
+
 log = logging.getLogger("train")
+
+
+# TrainConfig fields that change the training state's tree, shapes or dtypes (the rest, such as
+# steps or learning rates, restore into the same state).
+STATE_FIELDS = ("accumulation", "grad_clip_fused", "condition_mask", "variant", "model", "init")
 
 
 class TrainCheckpointError(Exception):
@@ -151,26 +158,44 @@ class TrainCheckpoints:
             raise self._none_readable(steps)
         return None
 
-    def restore_newest(self, like_state: Any) -> tuple[int, Any, dict, dict] | None:
+    def restore_newest(self, like_state: Any, config: TrainConfig | None = None) -> tuple[int, Any, dict, dict] | None:
         """(step, state, data, meta) of the newest readable step; None when there is none at all.
-        A step whose files are damaged is set aside; one that reads but does not fit ``like_state``
-        (the run's command changed its training state) raises :class:`TrainCheckpointError` and
-        nothing is moved. Raises it too when there are steps and none reads."""
+        A step whose files are damaged is set aside. One that does not fit ``like_state`` is told
+        apart by its stored config: where ``config`` (this run's) differs from it in a field that
+        shapes the training state, the command changed and :class:`TrainCheckpointError` lists
+        the fields (nothing is moved); where they agree, its files are damaged (e.g. Orbax's tree
+        metadata gone) and it is set aside. Raises too when there are steps and none reads."""
         steps = sorted(self.manager.all_steps(), reverse=True)
         for step in steps:
             try:
                 return (step, *self.restore(step, like_state))
             except Exception as e:  # Orbax raises many types for missing or truncated files
-                if not _damaged(e):
+                changed = None if _damaged(e) else self._state_changes(step, config)
+                if changed:
                     reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
                     raise TrainCheckpointError(
                         f"training checkpoint {self.directory / str(step)} does not restore into this run's training "
-                        f"state ({type(e).__name__}: {reason}); a changed accumulation, grad_clip_fused or "
-                        "condition_mask changes it: rerun with the original command or another --workdir") from None
+                        f"state ({type(e).__name__}: {reason}): this command changed {'; '.join(changed)}; rerun with "
+                        "the original command or use another --workdir") from None
                 self._set_aside(step, e)
         if steps:
             raise self._none_readable(steps)
         return None
+
+    def _state_changes(self, step: int, config: TrainConfig | None) -> list[str] | None:
+        """The differences between step ``step``'s stored config and ``config`` in the fields that
+        shape the training state; None (damaged) when they agree or the stored config is unreadable.
+        Without ``config`` every mismatch counts as a changed command, as before."""
+        if config is None:
+            return ["the training state"]
+        try:
+            stored = self.meta(step).get("config")
+        except Exception:  # the meta is damaged too
+            return None
+        if not isinstance(stored, dict):
+            return None
+        changed = [d for d in config_differences(stored, config) if d.split(":")[0] in STATE_FIELDS]
+        return changed or None
 
     def _none_readable(self, steps: list[int]) -> TrainCheckpointError:
         return TrainCheckpointError(f"no training checkpoint in {self.directory} can be read (steps "

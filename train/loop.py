@@ -8,9 +8,12 @@ checkpoint) and ``summary.json``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
+import os
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -73,7 +76,8 @@ class Session:
 
 
 def setup(cfg: TrainConfig, workdir: Path) -> Session:
-    """Devices and mesh, the initial model, the optimizer, the data iterator; writes ``config.json``."""
+    """Devices and mesh, the initial model, the optimizer, the data iterator. Writes nothing of the
+    run's own yet (``config.json`` is written by :func:`record_config` once the restore has passed)."""
     n_dev = jax.device_count()
     mesh = jax.make_mesh((n_dev,), ("data",), axis_types=(jax.sharding.AxisType.Auto,))
     log.info("devices: %d x %s; effective batch %d = %d micro x %d accumulation x %d devices",
@@ -88,7 +92,6 @@ def setup(cfg: TrainConfig, workdir: Path) -> Session:
     if stored_variant != cfg.variant:  # frozen_vae_sparse and _interpolated even have the same trees
         raise TrainCheckpointError(f"the run in {workdir} trains the {stored_variant} variant, not {cfg.variant}: "
                                    "use another --workdir for another variant")
-    (workdir / "config.json").write_text(json.dumps(to_dict(cfg), indent=2))
     datasets, weights, eval_set = build_datasets(cfg, workdir)  # first: a wrong data path costs no model load
     params, ssd_config = build_model(cfg)
     trainable, frozen = split_params(params, ssd_config.variant)
@@ -113,7 +116,7 @@ def setup(cfg: TrainConfig, workdir: Path) -> Session:
 def restore(s: Session) -> int:
     """Resume from the latest training checkpoint, if any (its params, optimizer, RNG and data
     position). Returns the step to start from."""
-    newest = s.ckpts.restore_newest(s.train_state())
+    newest = s.ckpts.restore_newest(s.train_state(), s.cfg)
     if newest is not None:
         latest, state, data_state, meta = newest
         s.iterator.set_state(data_state)
@@ -127,6 +130,38 @@ def restore(s: Session) -> int:
     return s.step
 
 
+def record_config(s: Session) -> None:
+    """``config.json`` and the workdir's mark, once every check of the run has passed."""
+    if hosts.is_primary():
+        _write_atomic(s.workdir / "config.json", json.dumps(to_dict(s.cfg), indent=2))
+        if not (s.workdir / MARK).exists():
+            (s.workdir / MARK).write_text("a train.run workdir: rerun the same command to resume\n")
+    hosts.barrier(f"config {s.workdir}")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.partial")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def read_record(path: Path, what: str) -> dict | None:
+    """A JSON object this run wrote (``init_eval.json``, ``summary.json``); None, with a warning
+    naming it, when it is missing, truncated or not an object (it is then redone or left out)."""
+    if not path.is_file():
+        return None
+    try:
+        raw = json.loads(path.read_text())
+    except (ValueError, RecursionError, OSError) as e:
+        log.warning("%s %s is unreadable (%s): %s", what, path, str(e).splitlines()[0][:120] if str(e) else type(e).__name__,
+                    "it is redone" if what == "the summary" else "left out")
+        return None
+    if not isinstance(raw, dict):
+        log.warning("%s %s holds a JSON %s, not an object: left out", what, path, type(raw).__name__)
+        return None
+    return raw
+
+
 def _scores(ev: dict) -> dict:
     return {k: v for k, v in ev.items() if k != "examples"}
 
@@ -136,13 +171,13 @@ def evaluate_initial(s: Session) -> tuple[dict, list]:
     ``init_eval.json``; a resumed run reads them back. Returns (summary entries, examples)."""
     cfg, path, examples_path = s.cfg, s.workdir / "init_eval.json", s.workdir / "init_examples.npz"
     if s.start_step > 0:
-        prev = json.loads(path.read_text()) if path.is_file() else {}
-        return {k: v for k, v in prev.items() if k.startswith("init")}, _read_examples(examples_path)
+        prev = read_record(path, "the initial model's scores") or {}
+        return {k: v for k, v in prev.items() if k.startswith("init") and isinstance(v, dict)}, _read_examples(examples_path)
     t0 = time.perf_counter()
     init_eval = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes)
     init_zero = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes, zero_condition=True)
     entries = {"start_step": 0, "init": _scores(init_eval), "init_zero_condition": _scores(init_zero)}
-    path.write_text(json.dumps(entries))
+    _write_atomic(path, json.dumps(entries))
     examples = init_eval.get("examples", [])
     if examples:  # for predictions.png, also after a resume
         np.savez(examples_path, **{f"{k}_{i}": a for i, ex in enumerate(examples) for k, a in zip(("rgb", "gt", "pred"), ex)})
@@ -153,9 +188,13 @@ def evaluate_initial(s: Session) -> tuple[dict, list]:
 def _read_examples(path: Path) -> list:
     if not path.is_file():
         return []
-    with np.load(path) as z:
-        n = len([k for k in z.files if k.startswith("rgb_")])
-        return [(z[f"rgb_{i}"], z[f"gt_{i}"], z[f"pred_{i}"]) for i in range(n)]
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            n = len([k for k in z.files if k.startswith("rgb_")])
+            return [(z[f"rgb_{i}"], z[f"gt_{i}"], z[f"pred_{i}"]) for i in range(n)]
+    except Exception as e:  # zipfile, numpy and OS errors for a damaged archive
+        log.warning("%s is unreadable (%s): predictions.png is left out", path, type(e).__name__)
+        return []
 
 
 class Stopped(Exception):
@@ -275,45 +314,87 @@ class WorkdirError(ValueError):
     """A ``--workdir`` that train.run may not write into; the message names it."""
 
 
-def claim_workdir(workdir: Path, force: bool = False) -> None:
-    """Make ``workdir`` this run's: new or empty, already a train.run workdir (its mark, or
-    ``config.json`` and ``checkpoints/`` from before the mark), or ``force``. Otherwise it holds
-    a user's files and :class:`WorkdirError` says so; nothing is written."""
+def _legacy_run(workdir: Path, entries: list[str]) -> bool:
+    """A train.run workdir from before the mark: nothing but train.run's outputs, and a
+    ``config.json`` that is a train.run config (its keys are TrainConfig's fields)."""
+    if not {"config.json", "checkpoints"} <= set(entries) or not set(entries) <= {*OUTPUTS, ".export.ssd-jax-partial"}:
+        return False
+    try:
+        raw = json.loads((workdir / "config.json").read_text())
+    except (ValueError, RecursionError, OSError):
+        return False
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    return isinstance(raw, dict) and {"name", "model", "steps"} <= set(raw) and set(raw) <= fields
+
+
+def claim_workdir(workdir: Path, force: bool = False) -> bool:
+    """Check that ``workdir`` may be this run's: new or empty, marked by train.run, a train.run
+    workdir from before the mark, or ``force``. Otherwise it holds files another tool or the user
+    wrote and :class:`WorkdirError` says so. Writes nothing (the mark comes with
+    :func:`record_config`). Returns whether the folder was new or empty."""
     if workdir.exists() and not workdir.is_dir():
         raise WorkdirError(f"--workdir {workdir} is a file, not a folder")
-    entries = sorted(p.name for p in workdir.iterdir()) if workdir.is_dir() else []
-    ours = MARK in entries or {"config.json", "checkpoints"} <= set(entries)
+    try:
+        entries = sorted(p.name for p in workdir.iterdir()) if workdir.is_dir() else []
+    except OSError as e:
+        raise WorkdirError(f"--workdir {workdir} cannot be read ({e.strerror or e})") from None
+    ours = MARK in entries or _legacy_run(workdir, entries)
     if entries and not ours and not force:
         foreign = [e for e in entries if e not in OUTPUTS] or entries
         raise WorkdirError(
             f"--workdir {workdir} holds files train.run did not write ({', '.join(foreign[:3])}"
             f"{', ...' if len(foreign) > 3 else ''}); use another folder, or pass --force to write there "
             f"(train.run writes only {', '.join(OUTPUTS)}; other files stay)")
-    workdir.mkdir(parents=True, exist_ok=True)
-    if hosts.is_primary() and MARK not in entries:
-        (workdir / MARK).write_text("a train.run workdir: rerun the same command to resume\n")
-    hosts.barrier(f"claim {workdir}")
+    return not entries
+
+
+def _remove_new_workdir(workdir: Path, existed: bool) -> None:
+    """A run refused before it trained, in a folder that was new or empty: leave it as it was."""
+    if hosts.is_primary() and workdir.is_dir():
+        for entry in workdir.iterdir():
+            shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+        if not existed:
+            workdir.rmdir()
+    hosts.barrier(f"clean {workdir}")
 
 
 def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False, force: bool = False) -> dict:
     """All phases; returns (and writes to ``summary.json``) the run's summary. A finished run
     (its last step, ``summary.json`` and ``export/`` there) is not evaluated or exported again
-    unless ``redo_final``. ``force``: write into a workdir that holds a user's files."""
+    unless ``redo_final``. ``force``: write into a workdir that holds a user's files. One run at a
+    time per workdir (a lock beside it, :mod:`ssd_jax.runtime.locks`)."""
+    from ssd_jax.runtime import locks
+
     workdir = workdir.resolve()
     claim_workdir(workdir, force)
-    s = setup(cfg, workdir)
-    start = restore(s)
-    done = workdir / "summary.json"
-    if start >= s.cfg.steps and done.is_file() and (workdir / "export").is_dir() and not redo_final:
+    lock = locks.exclusive(workdir, "train.run") if hosts.is_primary() else contextlib.nullcontext()
+    with lock:
+        existed = workdir.exists()
+        fresh = claim_workdir(workdir, force)  # again under the lock: another run may have started meanwhile
+        try:
+            s = setup(cfg, workdir)
+            start = restore(s)
+            record_config(s)
+        except BaseException:
+            if fresh:
+                _remove_new_workdir(workdir, existed)
+            raise
+        return _run_phases(s, start, redo_final)
+
+
+def _run_phases(s: Session, start: int, redo_final: bool) -> dict:
+    workdir = s.workdir
+    done = read_record(workdir / "summary.json", "the summary") if start >= s.cfg.steps else None
+    if done is not None and (workdir / "export").is_dir() and not redo_final:
         print(f"the run in {workdir} is finished (step {start} of {s.cfg.steps}): nothing to do "
               "(--redo-final evaluates and exports it again)", flush=True)
         s.ckpts.close()
-        return json.loads(done.read_text())
+        return done
     summary: dict = {"start_step": start}
     init_entries, init_examples = evaluate_initial(s)
     summary.update(init_entries)
     summary.update(train_loop(s))
     summary.update(evaluate_final(s, init_examples))
     summary.update({"steps": s.cfg.steps, "export": str(export(s))})
-    (workdir / "summary.json").write_text(json.dumps(summary, indent=2))
+    _write_atomic(workdir / "summary.json", json.dumps(summary, indent=2))
     return summary

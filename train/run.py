@@ -21,7 +21,9 @@ import jax
 
 from ssd_jax.checkpoint import CheckpointError
 from ssd_jax.runtime import compile_cache, cpu_process
-from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.runtime.cli_logging import os_error_line, setup_logging
+from ssd_jax.runtime.locks import LockedError
+from ssd_jax.runtime.paths import check_apart
 
 from .checkpointing import TrainCheckpointError
 from .config import PRESETS, apply_overrides
@@ -100,6 +102,8 @@ def _main(argv=None) -> int:
         p.error(str(e))
     workdir = args.workdir or Path("runs") / cfg.name
     try:
+        check_apart({"--workdir": workdir}, {"--init": cfg.init or None, "--hypersim": cfg.hypersim or None,
+                                             "--vkitti": cfg.vkitti or None}, WorkdirError)
         summary = run(cfg, workdir, args.redo_final, args.force)
     except Stopped as e:
         print(str(e), flush=True)
@@ -109,8 +113,11 @@ def _main(argv=None) -> int:
               "or at a second Ctrl-C); the checkpoints saved before are kept: rerun the same command to resume",
               flush=True)
         return 128 + getattr(e, "signum", signal.SIGINT)
-    except (TrainCheckpointError, CheckpointError, WorkdirError, DataError) as e:
+    except (TrainCheckpointError, CheckpointError, WorkdirError, DataError, LockedError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an unwritable or full workdir outside a checkpoint save
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
     print_summary(summary)
     return 0
