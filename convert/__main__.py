@@ -12,6 +12,8 @@ import sys
 from ssd_jax.checkpoint import CheckpointError
 from ssd_jax.configs import ConfigError
 from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.runtime.errors import no_space, os_error_line
+from ssd_jax.runtime.paths import check_apart
 
 from .pipeline_folder import export_pipeline, import_pipeline
 from .safetensors_io import CheckpointFormatError
@@ -40,6 +42,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     setup_logging(args.verbose)
     try:
+        check_apart({"--out": args.out}, {"--src": args.src, "--export": args.export,
+                                          "--text-embedding": args.text_embedding}, FileExistsError)
         if args.src:
             out = import_pipeline(args.src, args.out, args.text_embedding, args.variant, args.force,
                                   args.condition_mask)
@@ -50,6 +54,14 @@ def main(argv=None) -> int:
     except (CheckpointFormatError, CheckpointMismatchError, CheckpointError, ConfigError, EmbeddingError, NonFiniteWeightsError,
             FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an unwritable --out, a full disk (what the tool wrote is removed)
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
+    except Exception as e:  # Orbax wraps the errors of its writer threads
+        if not no_space(e):
+            raise
+        print(f"error: no space left on device while writing {args.out} (nothing of it is left)", file=sys.stderr)
         return 2
     return 0
 

@@ -183,10 +183,24 @@ def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = F
         raise FileExistsError(f"{out} exists and is not empty; pass --force to write into it (only what the export "
                               f"writes is replaced: {', '.join(EXPORTED)})")
     params, config = load_checkpoint(checkpoint)
-    vae = vae_params(params)
     tmp = staging_path(out)
     if tmp.exists():  # a killed export's
         shutil.rmtree(tmp)
+    try:
+        index = _write_export(tmp, params, config)
+    except BaseException:  # a full disk, an unwritable folder, a signal: no partial copy is left
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    published = publish_folder(tmp, out)
+    for stale in ("conditional_decoder", "conditional_encoder"):  # an earlier export's of another variant (--force)
+        if stale not in index and (published / stale).is_dir():
+            shutil.rmtree(published / stale)
+    return published
+
+
+def _write_export(tmp: Path, params: dict, config: SSDConfig) -> dict:
+    """The export's files into the staging folder ``tmp``; returns its ``model_index.json``."""
+    vae = vae_params(params)
     save_model(tmp / "vae", config.vae, vae)
     save_model(tmp / "unet", config.unet, params["unet"])
     (tmp / "scheduler").mkdir(parents=True)
@@ -208,8 +222,4 @@ def export_pipeline(checkpoint: str | Path, out: str | Path, overwrite: bool = F
         index["conditional_encoder"] = ["ssd_jax", ENCODER_CLASS]
     np.save(tmp / "text_embedding.npy", np.asarray(params["text_embedding"], np.float32))
     (tmp / "model_index.json").write_text(json.dumps(index, indent=2))
-    published = publish_folder(tmp, out)
-    for stale in ("conditional_decoder", "conditional_encoder"):  # an earlier export's of another variant (--force)
-        if stale not in index and (published / stale).is_dir():
-            shutil.rmtree(published / stale)
-    return published
+    return index

@@ -20,6 +20,7 @@ from safetensors import safe_open
 from safetensors.numpy import save_file
 
 from ssd_jax.runtime import reading
+from ssd_jax.runtime.paths import inside
 
 WEIGHTS = "diffusion_pytorch_model"
 _VARIANT_RE = re.compile(rf"^{WEIGHTS}\.(?:safetensors\.index\.)?([A-Za-z0-9_]+)\.(?:safetensors|json)$")
@@ -59,12 +60,25 @@ class LazyStateDict(Mapping[str, Any]):
         return sorted(set(self._files.values()))
 
 
+# The dtypes a diffusers checkpoint stores weights in (read with numpy; BF16 via ml_dtypes).
+READABLE_DTYPES = ("F32", "F16", "BF16", "F64")
+
+
 def _keys_of(path: Path) -> list[str]:
+    """The tensor names of a safetensors file, after its header is checked: every tensor of a
+    float dtype numpy reads (safetensors itself checks each tensor's bytes lie in the file)."""
     try:
         with safe_open(str(path), framework="np") as f:
-            return list(f.keys())
+            keys = list(f.keys())
+            dtypes = {k: f.get_slice(k).get_dtype() for k in keys}
     except Exception as e:  # safetensors raises its own error types for corrupt headers
         raise CheckpointFormatError(f"{path} is not a readable safetensors file: {e}") from None
+    odd = {k: d for k, d in dtypes.items() if d not in READABLE_DTYPES}
+    if odd:
+        k = sorted(odd)[0]
+        raise CheckpointFormatError(f"{path}: tensor {k} is stored as {odd[k]}; weights are read in "
+                                    f"{', '.join(READABLE_DTYPES)} ({len(odd)} tensor(s) in other dtypes)")
+    return keys
 
 
 def read_config(folder: str | Path) -> dict:
@@ -116,16 +130,18 @@ def find_weights(folder: str | Path, variant: str | None = None) -> LazyStateDic
 
 
 def _read_index(index: Path) -> LazyStateDict:
-    try:
-        weight_map = json.loads(index.read_text())["weight_map"]
-    except (json.JSONDecodeError, KeyError) as e:
-        raise CheckpointFormatError(f"{index} is not a valid safetensors index: {e}") from None
+    weight_map = read_json_object(index).get("weight_map")
+    if not isinstance(weight_map, dict) or not all(isinstance(v, str) for v in weight_map.values()):
+        raise CheckpointFormatError(f"{index} is not a valid safetensors index (no 'weight_map' of key -> shard file)")
     files: dict[str, Path] = {}
     by_shard: dict[str, list[str]] = {}
     for key, shard in weight_map.items():
         by_shard.setdefault(shard, []).append(key)
     for shard, keys in by_shard.items():
-        path = index.parent / shard
+        path = inside(index.parent, shard)
+        if path is None or Path(shard).name != shard:
+            raise CheckpointFormatError(f"{index} names shard {shard!r}, which is not a file name in {index.parent}: "
+                                        "an index may only name shards beside it")
         if not path.is_file():
             raise CheckpointFormatError(f"shard {shard} listed in {index.name} is missing from {index.parent}")
         present = set(_keys_of(path))

@@ -10,7 +10,7 @@ from ssd_jax.runtime.reading import read_npy
 
 
 class EmbeddingError(ValueError):
-    pass
+    """A text encoder or embedding file that cannot give the empty-prompt embedding; the message names it."""
 
 
 def empty_prompt_embedding(pipeline_dir: str | Path) -> np.ndarray:
@@ -19,12 +19,23 @@ def empty_prompt_embedding(pipeline_dir: str | Path) -> np.ndarray:
     from transformers import CLIPTextModel, CLIPTokenizer
 
     d = Path(pipeline_dir)
-    tokenizer = CLIPTokenizer.from_pretrained(d / "tokenizer")
-    encoder = CLIPTextModel.from_pretrained(d / "text_encoder", torch_dtype=torch.float32).eval()
-    tokens = tokenizer("", padding="max_length", max_length=tokenizer.model_max_length, truncation=True,
-                       return_tensors="pt")
-    with torch.no_grad():
-        emb = encoder(tokens.input_ids)[0]
+    weights = [d / "text_encoder" / n for n in ("model.safetensors", "model.safetensors.index.json")]
+    if not any(w.is_file() for w in weights):
+        pickles = sorted(p.name for p in (d / "text_encoder").glob("*.bin"))
+        found = f" (it holds {', '.join(pickles)}: a pickle, which is never loaded: it can run code)" if pickles else ""
+        raise EmbeddingError(f"{d / 'text_encoder'} has no model.safetensors{found}; pass --text-embedding FILE.npy "
+                             "([77, D]) or re-save the text encoder with safetensors")
+    try:
+        tokenizer = CLIPTokenizer.from_pretrained(d / "tokenizer")
+        encoder = CLIPTextModel.from_pretrained(d / "text_encoder", torch_dtype=torch.float32, use_safetensors=True).eval()
+        tokens = tokenizer("", padding="max_length", max_length=tokenizer.model_max_length, truncation=True,
+                           return_tensors="pt")
+        with torch.no_grad():
+            emb = encoder(tokens.input_ids)[0]
+    except Exception as e:  # transformers raises many types for a damaged tokenizer or encoder folder
+        reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise EmbeddingError(f"{d / 'text_encoder'} + {d / 'tokenizer'} cannot compute the empty-prompt embedding "
+                             f"({type(e).__name__}: {reason}); pass --text-embedding FILE.npy ([77, D])") from None
     return emb[0].float().numpy()
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -135,12 +136,26 @@ def check_resumable(run: Run) -> None:
             raise EvalError(f"{run.request.out} holds results of a different run ({changes}); use another --out")
     elif run.request.out.exists() and not run.request.out.is_dir():
         raise EvalError(f"--out {run.request.out} is a file, not a folder")
+    elif run.request.out.is_dir() and any(run.request.out.iterdir()):
+        entries = sorted(p.name for p in run.request.out.iterdir())
+        raise EvalError(f"--out {run.request.out} holds files eval.run did not write ({', '.join(entries[:3])}"
+                        f"{', ...' if len(entries) > 3 else ''}; no run.json): give a new or empty folder")
 
 
 def record_run(run: Run) -> None:
     """``run.json``: written once the method has loaded, so a run that fails before it leaves nothing."""
     run.request.out.mkdir(parents=True, exist_ok=True)
-    (run.request.out / "run.json").write_text(json.dumps(run.config, indent=2))
+    _write_atomic(run.request.out / "run.json", json.dumps(run.config, indent=2))
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """A temporary file renamed: a full disk or a kill leaves the old file or none, never half of one."""
+    tmp = path.with_name(f".{path.name}.partial")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def pending(run: Run) -> tuple[list[dict], set, list[str]]:
@@ -204,10 +219,10 @@ def write_outputs(out: Path, config: dict, rows: list[dict], total: int) -> dict
     settings = summarize(rows)
     summary = {**config, "complete": len(rows) >= total,
                "settings": {s: settings[s] for s in setting_order(settings)}}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    _write_atomic(out / "summary.json", json.dumps(summary, indent=2))
     entries = [{"method": config["method"], "dataset": config["dataset"], "summary": v,
                 "label": "" if s == STORED else f"({s} pts)"} for s, v in summary["settings"].items()]
-    (out / "table.md").write_text(table2(entries))
+    _write_atomic(out / "table.md", table2(entries))
     curve = sweep_curve(summary)
     if curve:
         sweep_plot(out / "sweep.png", {config["method"]: curve}, config["dataset"])

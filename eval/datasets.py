@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ssd_jax.runtime.paths import inside
 from ssd_jax.runtime.reading import read_rgb as read_rgb_file
 from ssd_jax.synthetic import render_scene
 
@@ -51,7 +52,11 @@ def _need(path: Path, what: str) -> Path:
 def read_png_depth(path: Path, scale: float) -> np.ndarray:
     """uint16 depth PNG -> float32 metres (``value / scale``; 0 stays 0 = missing)."""
     _need(path, "depth PNG")
-    arr = np.asarray(Image.open(path))
+    try:
+        with Image.open(path) as im:
+            arr = np.asarray(im)
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        raise RawDataError(f"{path} is not a readable depth PNG ({e})") from None
     if arr.ndim != 2 or arr.dtype not in (np.uint16, np.int32, np.uint8, np.int16):
         raise RawDataError(f"{path}: expected a single-channel 16-bit depth PNG, got shape {arr.shape} dtype {arr.dtype}")
     return (arr.astype(np.float64) / scale).astype(np.float32)
@@ -60,6 +65,41 @@ def read_png_depth(path: Path, scale: float) -> np.ndarray:
 def read_rgb(path: Path) -> np.ndarray:
     _need(path, "image")
     return read_rgb_file(path, RawDataError)  # 16-bit greyscale scaled to 8 bit, not clipped
+
+
+def _h5(path: Path):
+    """An HDF5 file opened for reading; not HDF5 (or damaged) -> :class:`RawDataError` naming it."""
+    import h5py
+
+    try:
+        return h5py.File(path, "r")
+    except (OSError, ValueError) as e:
+        raise RawDataError(f"{path} is not a readable HDF5 file ({str(e).splitlines()[0][:160]})") from None
+
+
+def _mat(path: Path) -> dict:
+    """A MATLAB (v5) file's variables; anything else -> :class:`RawDataError` naming it."""
+    from scipy.io import loadmat
+
+    try:
+        return loadmat(path)
+    except Exception as e:  # scipy raises ValueError, MatReadError, TypeError, NotImplementedError (v7.3) ...
+        raise RawDataError(f"{path} is not a readable MATLAB file ({type(e).__name__}: "
+                           f"{str(e).splitlines()[0][:160] if str(e) else ''})") from None
+
+
+def read_intrinsics(path: Path) -> np.ndarray:
+    """A camera matrix text file (3x3, or a 3x4 / 4x4 whose top-left 3x3 is K) -> ``[3, 3]``;
+    anything else -> :class:`RawDataError` naming it."""
+    try:
+        k = np.loadtxt(path, ndmin=2)
+    except (ValueError, OSError, UnicodeDecodeError) as e:
+        raise RawDataError(f"{path} is not a camera matrix ({str(e).splitlines()[0][:160] if str(e) else e})") from None
+    if k.size == 9:
+        k = k.reshape(3, 3)
+    if k.shape[0] < 3 or k.shape[1] < 3 or not np.all(np.isfinite(k[:3, :3])):
+        raise RawDataError(f"{path} is not a camera matrix (shape {list(k.shape)}, need 3x3)")
+    return k[:3, :3]
 
 
 def _hw_first(x: np.ndarray, channels: int | None) -> np.ndarray:
@@ -78,11 +118,9 @@ def _hw_first(x: np.ndarray, channels: int | None) -> np.ndarray:
 def _nyu_bundle(src: Path) -> Iterator[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
     """``(i, rgb [228, 304, 3] uint8, hints [228, 304], gt [228, 304])`` from the sparsity-agnostic-DC
     HDF5 bundles, in their order (that of the official test split)."""
-    import h5py
-
     img_gt = _need(src / "nyu_img_gt.h5", "NYUv2 RGB+GT bundle")
     hints = _need(src / "nyu_pred_with_500.h5", "NYUv2 500-hint bundle")
-    with h5py.File(img_gt, "r") as f, h5py.File(hints, "r") as g:
+    with _h5(img_gt) as f, _h5(hints) as g:
         for key, file, name in (("img", f, img_gt), ("gt", f, img_gt), ("hints", g, hints)):
             if key not in file:
                 raise RawDataError(f"{name} has no dataset '{key}' (it has {sorted(file.keys())})")
@@ -120,16 +158,15 @@ def nyu_official(src: Path) -> Iterator[Sample]:
     ``splits.mat``'s 1-based ``testNdxs``) at 640x480, the bundles' 500 hints mapped onto that grid
     (:func:`eval.protocols.nyu_hints_to_full`) and the bundles' 304x228 GT. Each bundle image must
     match the crop of its official image, else the files are of different releases or orders."""
-    import h5py
-    from scipy.io import loadmat
-
     labelled = _need(src / "nyu_depth_v2_labeled.mat", "NYUv2 official labelled set")
     splits = _need(src / "splits.mat", "NYUv2 official splits")
     try:
-        test = np.asarray(loadmat(splits)["testNdxs"]).reshape(-1).astype(np.int64)
-    except (KeyError, ValueError, OSError) as e:
+        test = np.asarray(_mat(splits)["testNdxs"]).reshape(-1).astype(np.int64)
+    except (KeyError, ValueError, TypeError) as e:
         raise RawDataError(f"{splits}: no readable 'testNdxs' ({e})") from None
-    with h5py.File(labelled, "r") as f:
+    if test.size == 0:
+        raise RawDataError(f"{splits}: 'testNdxs' is empty")
+    with _h5(labelled) as f:
         if "images" not in f:
             raise RawDataError(f"{labelled} has no dataset 'images' (it has {sorted(f.keys())})")
         images = f["images"]
@@ -158,6 +195,9 @@ def _scannet_frames(src: Path, split: Path | None) -> list[tuple[str, str]]:
         if not parts:
             continue
         first = Path(parts[0])  # "sceneXXXX_XX/frame" or "sceneXXXX_XX/color/frame.jpg ..."
+        if inside(split.parent, parts[0]) is None or first.parts[0] in ("..", "."):
+            raise RawDataError(f"{split}: entry {parts[0]!r} is not a 'scene/frame' name (a path out of the scans "
+                               "folder is refused)")
         frames.append((first.parts[0], first.stem))
     if not frames:
         raise RawDataError(f"{split} lists no frames")
@@ -191,43 +231,52 @@ def scannet(src: Path, split: Path | None = None, num_points: int = 500) -> Iter
         if gt.shape[::-1] != SCANNET_SIZE:
             raise RawDataError(f"{depth_file} is {gt.shape[1]}x{gt.shape[0]}, expected 640x480")
         k_file = base / "intrinsic" / "intrinsic_depth.txt"
-        k = np.loadtxt(k_file)[:3, :3] if k_file.is_file() else None
+        k = read_intrinsics(k_file) if k_file.is_file() else None
         name = str(int(frame)) if frame.isdigit() else frame
         yield Sample(f"{scene}_{name}", np.asarray(rgb_img), sparse_from_gt(gt, num_points, SEED), gt, k)
 
 
 def ibims(src: Path, num_points: int = 1000) -> Iterator[Sample]:
     """iBims-1 core set (100 images, 640x480): valid = mask_transp * mask_invalid * (depth != 0)."""
-    from scipy.io import loadmat
-
     files = sorted(src.rglob("*.mat"))
     if not files:
         raise RawDataError(f"no iBims-1 .mat files under {src}")
     for path in files:
-        mat = loadmat(path)
+        mat = _mat(path)
         if "data" not in mat:
             raise RawDataError(f"{path} has no 'data' struct")
         data = mat["data"]
-        fields = data.dtype.names or ()
+        fields = getattr(data.dtype, "names", None) or ()
         missing = [k for k in ("rgb", "depth", "mask_invalid", "mask_transp") if k not in fields]
         if missing:
             raise RawDataError(f"{path}: the data struct lacks {missing} (has {list(fields)})")
-        depth = np.asarray(data["depth"][0][0], np.float64)
-        valid = (np.asarray(data["mask_transp"][0][0]) != 0) & (np.asarray(data["mask_invalid"][0][0]) != 0) & (depth != 0)
-        gt = np.where(valid, depth, 0).astype(np.float32)
-        calib = np.asarray(data["calib"][0][0], np.float64).T if "calib" in fields else None  # stored transposed
-        yield Sample(path.stem, np.asarray(data["rgb"][0][0], np.uint8), sparse_from_gt(gt, num_points, SEED), gt, calib)
+        try:
+            depth = np.asarray(data["depth"][0][0], np.float64)
+            valid = (np.asarray(data["mask_transp"][0][0]) != 0) & (np.asarray(data["mask_invalid"][0][0]) != 0) & (depth != 0)
+            rgb = np.asarray(data["rgb"][0][0])
+            calib = np.asarray(data["calib"][0][0], np.float64).T if "calib" in fields else None  # stored transposed
+        except (ValueError, TypeError, IndexError) as e:
+            raise RawDataError(f"{path}: the data struct's fields are not arrays of the iBims-1 layout ({e})") from None
+        if depth.ndim != 2 or rgb.shape != (*depth.shape, 3) or valid.shape != depth.shape:
+            raise RawDataError(f"{path}: rgb {list(rgb.shape)}, depth {list(depth.shape)} and its masks do not agree "
+                               "(need [H, W, 3], [H, W])")
+        if calib is not None and calib.shape != (3, 3):
+            raise RawDataError(f"{path}: calib is {list(calib.shape)}, not 3x3")
+        gt = np.where(valid & np.isfinite(depth), depth, 0).astype(np.float32)
+        yield Sample(path.stem, np.clip(rgb, 0, 255).astype(np.uint8), sparse_from_gt(gt, num_points, SEED), gt, calib)
 
 
 def _resolve(root: Path, listed: str) -> Path:
-    """A path from a VOID list: relative to the release root, its parent, or with leading folders stripped."""
+    """A path from a VOID list, inside the release ``root``: relative to it, or with leading
+    folders stripped (lists name ``void_release/void_1500/...`` or ``void_1500/...``). A path that
+    leaves ``root`` (absolute, or ``..``) is refused: a list may not pull in files from elsewhere."""
     rel = Path(listed)
-    for base in (root, root.parent, *root.parents):
-        if (base / rel).exists():
-            return base / rel
-    for k in range(1, len(rel.parts)):
-        if (root / Path(*rel.parts[k:])).exists():
-            return root / Path(*rel.parts[k:])
+    if inside(root, listed) is None:
+        raise RawDataError(f"VOID list entry {listed!r} points outside the release {root}: refused")
+    for k in range(len(rel.parts)):
+        candidate = inside(root, Path(*rel.parts[k:]))
+        if candidate is not None and candidate.exists():
+            return candidate
     raise RawDataError(f"VOID list entry {listed!r} not found under {root}")
 
 
@@ -242,10 +291,10 @@ def void(src: Path, density: int) -> Iterator[Sample]:
     if len(read["sparse_depth"]) != n or len(read["ground_truth"]) != n:
         raise RawDataError(f"VOID lists disagree under {root}: {n} images, {len(read['sparse_depth'])} sparse, "
                            f"{len(read['ground_truth'])} ground truth")
-    release = root.parent
+    release = src
     for i in range(n):
         image = _resolve(release, read["image"][i])
-        k = np.loadtxt(_resolve(release, read["intrinsics"][i])) if "intrinsics" in read else None
+        k = read_intrinsics(_resolve(release, read["intrinsics"][i])) if "intrinsics" in read else None
         yield Sample(f"{image.parent.parent.name}_{image.stem}", read_rgb(image),
                      read_png_depth(_resolve(release, read["sparse_depth"][i]), 256.0),
                      read_png_depth(_resolve(release, read["ground_truth"][i]), 256.0), k)
@@ -266,7 +315,7 @@ def kitti(src: Path, window: int = 7, threshold: float = 1.5) -> Iterator[Sample
         hints = read_png_depth(root / "velodyne_raw" / image.name.replace("_sync_image_", "_sync_velodyne_raw_", 1), 256.0)
         gt = read_png_depth(root / "groundtruth_depth" / image.name.replace("_sync_image_", "_sync_groundtruth_depth_", 1), 256.0)
         k_file = root / "intrinsics" / f"{image.stem}.txt"
-        k = np.loadtxt(k_file).reshape(3, 3) if k_file.is_file() else None
+        k = read_intrinsics(k_file) if k_file.is_file() else None
         yield Sample(image.stem, read_rgb(image), filter_lidar_outliers(hints, window, threshold), gt, k)
 
 
@@ -280,7 +329,7 @@ def ddad(src: Path, window: int = 7, threshold: float = 1.5) -> Iterator[Sample]
         raise RawDataError(f"{root / 'gt'} holds no PNG depth maps")
     for name in names:
         k_file = root / "intrinsics" / f"{name}.txt"
-        k = np.loadtxt(k_file).reshape(3, 3) if k_file.is_file() else None
+        k = read_intrinsics(k_file) if k_file.is_file() else None
         hints = read_png_depth(root / "hints" / f"{name}.png", 256.0)
         yield Sample(name, read_rgb(root / "rgb" / f"{name}.png"), filter_lidar_outliers(hints, window, threshold),
                      read_png_depth(root / "gt" / f"{name}.png", 256.0), k)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -44,15 +45,34 @@ def _atomic(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
+PARTIAL_MARK = ".ssd-jax-prepare-partial"  # an eval.prepare in progress (meta.json marks a finished one)
+LAYOUT_ENTRIES = ("rgb", "sparse", "gt", "intrinsics", "meta.json", PARTIAL_MARK)
+
+
+def check_new_layout(root: Path) -> None:
+    """``root`` may be written by eval.prepare: new, empty, or an unfinished prepare's (its mark).
+    A finished set (meta.json) or a folder holding other files is refused by name."""
+    if root.exists() and not root.is_dir():
+        raise LayoutError(f"--out {root} is a file, not a folder")
+    if (root / "meta.json").exists():
+        raise LayoutError(f"{root} already holds a prepared dataset (meta.json): choose another --out "
+                          "or remove it first")
+    entries = sorted(p.name for p in root.iterdir()) if root.is_dir() else []
+    if entries and PARTIAL_MARK not in entries:
+        raise LayoutError(f"--out {root} holds files eval.prepare did not write ({', '.join(entries[:3])}"
+                          f"{', ...' if len(entries) > 3 else ''}): give a new or empty folder")
+
+
 class LayoutWriter:
     """Writes samples one by one; ``close()`` writes ``meta.json`` (its presence marks a complete set)."""
 
     def __init__(self, root: str | Path, dataset: str, protocol: Protocol, **meta):
         self.root = Path(root)
         self.protocol = protocol
-        if (self.root / "meta.json").exists():
-            raise LayoutError(f"{self.root} already holds a prepared dataset (meta.json): choose another --out "
-                              "or remove it first")
+        check_new_layout(self.root)
+        self._existed = self.root.is_dir() and not (self.root / PARTIAL_MARK).exists()  # a user's empty folder
+        self.root.mkdir(parents=True, exist_ok=True)
+        (self.root / PARTIAL_MARK).write_text("an eval.prepare in progress: rerun it to start again\n")
         for sub in ("rgb", "sparse", "gt", "intrinsics"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
         self.meta = {"dataset": dataset, "protocol": protocol.to_dict(),
@@ -80,7 +100,17 @@ class LayoutWriter:
         self.meta.update(count=self.count, sparse_points={"min": int(pts.min()), "median": float(np.median(pts)),
                                                           "max": int(pts.max())})
         _atomic(self.root / "meta.json", lambda f: f.write(json.dumps(self.meta, indent=2).encode()))
+        (self.root / PARTIAL_MARK).unlink(missing_ok=True)
         return self.meta
+
+    def discard(self) -> None:
+        """Remove what this writer wrote (the folder was new, empty or an unfinished prepare's); a
+        user's empty folder stays, empty."""
+        if not self._existed:
+            shutil.rmtree(self.root, ignore_errors=True)
+            return
+        for entry in self.root.iterdir():
+            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink(missing_ok=True)
 
 
 class EvalSet:

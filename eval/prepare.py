@@ -21,10 +21,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.runtime.errors import os_error_line
+from ssd_jax.runtime.locks import LockedError, exclusive
+from ssd_jax.runtime.paths import check_apart
 from ssd_jax.sizes import parse_size
 
 from . import datasets
-from .layout import LayoutError, LayoutWriter
+from .layout import LayoutError, LayoutWriter, check_new_layout
 from .protocols import DEFAULT, PROTOCOLS, TABLE, protocol_for
 
 # The number of images in each full release (None: any), for the closing line's check.
@@ -56,6 +59,22 @@ def samples(name: str, src: Path | None, args):
     return datasets.ddad(src)
 
 
+def _prepare(args, protocol) -> dict:
+    """Every sample into ``args.out``; on any failure the folder is removed again (it was new, or
+    an unfinished prepare's), so no partial set is left."""
+    writer = LayoutWriter(args.out, args.dataset, protocol, description=protocol.description,
+                          source=str(args.src) if args.src else None)
+    try:
+        for s in tqdm(samples(args.dataset, args.src, args), desc=f"prepare {args.dataset}", unit="img"):
+            writer.write(s)
+        if writer.count == 0:
+            raise datasets.RawDataError(f"no samples found in {args.src}")
+        return writer.close()
+    except BaseException:
+        writer.discard()
+        raise
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m eval.prepare", description=__doc__.split("\n")[0])
     ap.add_argument("--dataset", required=True, choices=sorted(TABLE), help="which benchmark the release is")
@@ -79,15 +98,16 @@ def main(argv=None) -> int:
 
     protocol, expected = protocol_for(args.dataset, args.protocol), EXPECTED_COUNT[args.dataset]
     try:
-        writer = LayoutWriter(args.out, args.dataset, protocol, description=protocol.description,
-                              source=str(args.src) if args.src else None)
-        for s in tqdm(samples(args.dataset, args.src, args), desc=f"prepare {args.dataset}", unit="img"):
-            writer.write(s)
-        if writer.count == 0:
-            raise datasets.RawDataError(f"no samples found in {args.src}")
-        meta = writer.close()
-    except (datasets.RawDataError, LayoutError) as e:
+        if args.src is not None:
+            check_apart({"--out": args.out}, {"--src": args.src, "--split": args.split}, LayoutError)
+        check_new_layout(args.out)
+        with exclusive(args.out, "eval.prepare"):
+            meta = _prepare(args, protocol)
+    except (datasets.RawDataError, LayoutError, LockedError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an unwritable --out, a full disk: what was written is removed
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
     note = "" if expected is None or meta["count"] == expected else f" (the full release has {expected})"
     print(f"{args.dataset} ({protocol.name} protocol): {meta['count']} images{note} -> {args.out}; sparse points per image "

@@ -22,6 +22,8 @@ import math
 import sys
 from pathlib import Path
 
+from ssd_jax.runtime.errors import os_error_line
+from ssd_jax.runtime.paths import check_apart
 from ssd_jax.runtime.reading import read_json_object
 
 from .results import DATASET_TITLES, STORED, sweep_curve, sweep_plot, table2
@@ -102,6 +104,13 @@ def _check_summary(s: dict, path: Path) -> None:
             raise ReportError(f"{path} is not an eval.run summary (no {kind.__name__} {key!r})")
     if not isinstance(s.get("protocol") or {}, dict):
         raise ReportError(f"{path}: 'protocol' is not an object")
+    if not isinstance(s.get("sampling") or {}, dict) or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in (s.get("sampling") or {}).values()):
+        raise ReportError(f"{path}: 'sampling' is not an object of integers (steps, ensemble, seed)")
+    if not s["dataset"] or Path(s["dataset"]).name != s["dataset"] or s["dataset"] in (".", ".."):
+        raise ReportError(f"{path}: dataset {s['dataset']!r} is not a plain name (it names the report's files)")
+    if s.get("algorithm") is not None and not isinstance(s["algorithm"], str):
+        raise ReportError(f"{path}: 'algorithm' is not a string")
     for setting, entry in s["settings"].items():
         ok = isinstance(entry, dict) and all(isinstance(entry.get(k), (int, float)) for k in ("mae", "rmse"))
         if not ok:
@@ -176,11 +185,18 @@ def main(argv=None) -> int:
             ap.error(f"--paper-row: no paper row {key!r} (rows: {', '.join(paper['methods'])})")
         rows[name] = key
     try:
+        if args.out.exists() and not args.out.is_dir():
+            raise ReportError(f"--out {args.out} is a file, not a folder (the report writes report.md and plots into it)")
+        check_apart({"--out": args.out}, {f"folder #{i + 1}": f for i, f in enumerate(args.folders)}, ReportError, may_hold=True)
         summaries = load_summaries(args.folders)
+        text = build_report(summaries, args.out, rows)
     except ReportError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(build_report(summaries, args.out, rows))
+    except OSError as e:
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
+    print(text)
     return 0
 
 

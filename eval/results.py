@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import os
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger("eval")
 
 FIELDS = ["setting", "name", "num_points", "mae", "rmse", "n_pixels", "latency_s", "error"]
 STORED = "stored"  # the prepared set's own sparse condition; a number = re-sampled from GT with that many points
@@ -17,19 +20,42 @@ DATASET_TITLES = {"nyu": "NYUv2", "scannet": "ScanNet", "ibims": "iBims-1", "voi
 
 
 def read_rows(path: Path) -> list[dict]:
-    """Rows of a results CSV; a last line cut off by an interruption is dropped (it is redone)."""
+    """Rows of a results CSV. A row that is not one this program writes (a field that is not a
+    number, a negative error or count, an unknown setting) is named in a warning and dropped, so
+    its image is scored again; a last line cut off by an interruption is dropped quietly."""
     if not path.is_file():
         return []
-    rows = []
-    with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            try:
-                rows.append({"setting": r["setting"], "name": r["name"], "num_points": int(r["num_points"]),
-                             "mae": float(r["mae"]), "rmse": float(r["rmse"]), "n_pixels": int(r["n_pixels"]),
-                             "latency_s": float(r["latency_s"]), "error": r.get("error") or ""})
-            except (KeyError, TypeError, ValueError):
-                continue
+    rows, bad = [], []
+    with open(path, newline="", errors="replace") as f:
+        lines = list(csv.DictReader(f))
+    for i, r in enumerate(lines):
+        problem = _row_problem(r)
+        if problem is None:
+            rows.append({"setting": r["setting"], "name": r["name"], "num_points": int(r["num_points"]),
+                         "mae": float(r["mae"]), "rmse": float(r["rmse"]), "n_pixels": int(r["n_pixels"]),
+                         "latency_s": float(r["latency_s"]), "error": r.get("error") or ""})
+        elif i < len(lines) - 1 or None not in r.values():  # not the truncated last line of a killed run
+            bad.append(f"line {i + 2} ({problem})")
+    if bad:
+        log.warning("%s: %d row(s) are not results this program wrote and are scored again: %s", path, len(bad),
+                    "; ".join(bad[:5]) + (" ..." if len(bad) > 5 else ""))
     return rows
+
+
+def _row_problem(r: dict) -> str | None:
+    """Why a CSV row is not a result row, or None."""
+    if any(r.get(k) is None for k in FIELDS[:-1]):
+        return "fields missing"
+    if not r["name"] or not (r["setting"] == STORED or r["setting"].isdigit()):
+        return f"setting {r['setting']!r}"
+    for key, kind in (("num_points", int), ("n_pixels", int), ("mae", float), ("rmse", float), ("latency_s", float)):
+        try:
+            value = kind(r[key])
+        except ValueError:
+            return f"{key} {r[key]!r} is not a number"
+        if value < 0:  # NaN passes: a failed prediction's row
+            return f"{key} {r[key]} is negative"
+    return None
 
 
 class RowWriter:
@@ -38,11 +64,14 @@ class RowWriter:
     def __init__(self, path: Path, rows: list[dict]):
         self.path = path
         tmp = path.with_name(f".{path.name}.tmp")
-        with open(tmp, "w", newline="") as f:  # rewrite the kept rows: drops a truncated last line
-            w = csv.DictWriter(f, FIELDS)
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "w", newline="") as f:  # rewrite the kept rows: drops a truncated last line
+                w = csv.DictWriter(f, FIELDS)
+                w.writeheader()
+                w.writerows(rows)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
         self.file = open(path, "a", newline="")  # noqa: SIM115 (closed by close())
         self.writer = csv.DictWriter(self.file, FIELDS)
 

@@ -29,6 +29,9 @@ from pathlib import Path
 
 from ssd_jax.runtime import cpu_process, xla_cpu_flags
 from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.runtime.errors import os_error_line
+from ssd_jax.runtime.locks import LockedError, exclusive
+from ssd_jax.runtime.paths import check_apart
 
 from .benchmark import EvalError, EvalRequest, run
 from .results import STORED
@@ -81,14 +84,21 @@ def main(argv=None) -> int:
             ap.error("--method interpolation takes no --checkpoint")
     elif args.checkpoint is None:
         ap.error(f"--method {args.method} needs --checkpoint")
+    if args.limit is not None and args.limit < 1:
+        ap.error(f"--limit takes a number of images >= 1, got {args.limit} (leave it out for all)")
     sampling = (args.steps, args.ensemble, args.seed) if args.method.startswith("marigold-") else None
     req = EvalRequest(args.data, args.out, args.method, args.checkpoint, args.processing_resolution,
                       tuple(parse_points(args.num_points)), args.limit, args.dtype, args.name, not args.no_progress,
                       sampling)
     try:
-        summary = run(req)
-    except EvalError as e:
+        check_apart({"--out": args.out}, {"--data": args.data, "--checkpoint": args.checkpoint}, EvalError)
+        with exclusive(args.out, "eval.run"):
+            summary = run(req)
+    except (EvalError, LockedError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an unwritable --out, a full disk (results.csv keeps every row written whole)
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
     return 1 if any(v["not_evaluated"] for v in summary["settings"].values()) else 0
 

@@ -14,7 +14,9 @@ Version 1 checkpoints (written before the 3-channel condition) load as the mask 
 from __future__ import annotations
 
 import shutil
+import time
 from collections.abc import Mapping
+from glob import escape as glob_escape
 from pathlib import Path
 
 import jax
@@ -68,12 +70,30 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     if config.variant == LATE_FUSION and has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"the conditional decoder's params do not match condition_mask={config.condition_mask}")
     meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict(), "decoder_is_vae": bool(decoder_is_vae)}
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
-        ckpt.save(target, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
+    try:
+        with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
+            ckpt.save(target, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
+    except BaseException:  # a full disk, an unwritable folder, a signal: no partial copy is left
+        if primary:
+            _remove_partial(target)
+        raise
     if target != path and primary:
         publish_folder(target, path)  # replaces only what the save wrote; a user's other files stay
     hosts.barrier(f"publish {path}")
     return path
+
+
+def _remove_partial(target: Path) -> None:
+    """What a failed save left: Orbax's temporary folder(s) of ``target``, and ``target`` itself
+    (a new path or the staging copy, never an old checkpoint: that one is replaced only after)."""
+    for _ in range(50):  # Orbax's writer threads may still be creating files for a moment
+        leftovers = [*target.parent.glob(f"{glob_escape(target.name)}.orbax-checkpoint-tmp*"),
+                     *([target] if target.exists() else [])]
+        if not leftovers:
+            return
+        for folder in leftovers:
+            shutil.rmtree(folder, ignore_errors=True)
+        time.sleep(0.1)
 
 
 def read_meta(path: str | Path) -> dict:

@@ -25,6 +25,7 @@ import numpy as np
 
 from .runtime import cpu_process, xla_cpu_flags
 from .runtime.cli_logging import setup_logging
+from .runtime.errors import os_error_line
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 METHODS = ("ssd", "e2e-ls", "marigold-ls", "marigold-dc")  # ssd_jax.pipeline.ALL_METHODS (not imported here: --help stays fast)
@@ -65,7 +66,7 @@ def _pairs(image: Path, sparse: Path, out: Path, vis: Path | None) -> list[tuple
 def _check_outputs(pairs, inputs: list[Path], force: bool, skip_existing: bool) -> list:
     """Refuse an output that is an input; an existing output needs ``--force`` (or, to continue
     a folder run, ``--skip-existing``: its samples are left out). Returns the samples to run."""
-    protected = {p.resolve() for p in inputs}
+    protected = {p.resolve() for p in inputs}  # folders too: nothing is written inside an input
     for image, sparse, out, vis in pairs:
         protected.update({image.resolve(), sparse.resolve()})
     written: dict[Path, Path] = {}
@@ -81,6 +82,10 @@ def _check_outputs(pairs, inputs: list[Path], force: bool, skip_existing: bool) 
         for o in outputs:
             if o.resolve() in protected:
                 raise UsageError(f"{o} is an input; it will not be overwritten (choose another --out/--vis)")
+            holder = next((p for p in protected if p in o.resolve().parents), None)
+            if holder is not None:
+                raise UsageError(f"{o} lies inside the input {holder}; nothing is written inside an input "
+                                 "(choose another --out/--vis)")
         existing = [o for o in outputs if o.exists()]
         if existing and skip_existing and all(o.exists() for o in outputs):
             continue
@@ -139,13 +144,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     setup_logging(args.verbose, "%(levelname)s: %(message)s")
 
-    from .checkpoint import CheckpointError
-    from .configs import ConfigError
     from .runtime import compile_cache
 
     compile_cache.enable()
-    from .depth.visualize import save_depth_png
-    from .pipeline import InputError, Pipeline
+    from .pipeline import InputError
 
     try:
         if args.processing_resolution < 0:
@@ -157,7 +159,37 @@ def main(argv=None) -> int:
         except InputError as e:
             raise UsageError(f"--{e}") from None
         pairs = _pairs(args.image, args.sparse, args.out, args.vis)
-        todo = _check_outputs(pairs, [args.checkpoint], args.force, args.skip_existing)
+        inputs = [args.checkpoint, args.image, args.sparse]
+        _check_outputs(pairs, inputs, args.force, args.skip_existing)  # before the lock: a refusal writes nothing
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    from .runtime.locks import LockedError, exclusive
+
+    target = args.out if args.image.is_dir() else pairs[0][2]  # the file written: --out x and x.npy are one
+    try:
+        with exclusive(target, "ssd_jax.infer"):
+            if args.vis is not None and args.vis.resolve() != target.resolve():
+                with exclusive(args.vis, "ssd_jax.infer"):
+                    return _run(args, pairs, inputs, sampling)
+            return _run(args, pairs, inputs, sampling)
+    except LockedError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the lock's folder cannot be made or written
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
+
+
+def _run(args, pairs, inputs, sampling) -> int:
+    """The samples of ``pairs`` still to do, under the outputs' locks."""
+    from .checkpoint import CheckpointError
+    from .configs import ConfigError
+    from .depth.visualize import save_depth_png
+    from .pipeline import InputError, Pipeline
+
+    try:
+        todo = _check_outputs(pairs, inputs, args.force, args.skip_existing)  # again: the outputs as they are now
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -195,12 +227,18 @@ def main(argv=None) -> int:
                   "nothing written", file=sys.stderr)
             failed.append(image.name)
             continue
+        appeared = [o for o in (out, vis) if o is not None and o.exists() and not args.force and not args.skip_existing]
+        if appeared:  # written by another program while this one ran: not replaced without --force
+            print(f"error: {image}: {appeared[0]} appeared while this run went on; it is not replaced (--force "
+                  "replaces it)", file=sys.stderr)
+            failed.append(image.name)
+            continue
         try:
             _save_atomic(out, lambda f: _write_npy(f, depth))
             if vis:
                 _save_atomic(vis, lambda f: save_depth_png(f, depth))
         except OSError as e:
-            print(f"error: {image}: could not write its output ({e})", file=sys.stderr)
+            print(f"error: {image}: could not write its output ({os_error_line(e)})", file=sys.stderr)
             failed.append(image.name)
             continue
         print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "

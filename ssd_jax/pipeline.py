@@ -277,6 +277,7 @@ class Pipeline:
             res = self.processing_resolution if processing_resolution is None else _check_resolution(processing_resolution)
             size = processing_size(h, w, res)
         psize = (padded(size[0]), padded(size[1]))
+        self._check_input_fits(psize, size)
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
         rgb_proc = resize_and_pad(jnp.asarray(rgb[None]), size, psize)
         if self.method in MULTISTEP:
@@ -295,4 +296,23 @@ class Pipeline:
         degenerate = bool(np.asarray(degenerate)[0])
         if degenerate:
             log.warning("the prediction is constant over the sparse points: depth set to their mean")
-        return Prediction(np.asarray(out[0], np.float32), np.asarray(rel[0], np.float32), degenerate)
+        depth_out = np.asarray(out[0], np.float32)
+        negative = int((depth_out < 0).sum())
+        if negative:
+            log.warning("the scale and shift fitted to %d sparse point(s) give negative depth at %d pixel(s) (%.1f%%, "
+                        "down to %.2f m): the fit extrapolates beyond the points' range; more or better-spread points "
+                        "are needed for a metric map there", int(valid.sum()), negative,
+                        100 * negative / depth_out.size, float(depth_out.min()))
+        return Prediction(depth_out, np.asarray(rel[0], np.float32), degenerate)
+
+    def _check_input_fits(self, psize: tuple[int, int], size: tuple[int, int]) -> None:
+        """Refuse a processing size before anything of its size is allocated: its first VAE
+        activation alone (``[H, W, C0]`` float32, with the input) exceeding free memory is a lower
+        bound of what the forward needs. The compiled forward's own check follows."""
+        first = self.model.config.vae.block_out_channels[0]
+        need = psize[0] * psize[1] * (first + 3) * 4
+        free = memory.free_bytes(jax.devices()[0])
+        if free is not None and need > free:
+            raise InputError(f"at processing size {format_size(size)} the forward needs more than {need / 2**30:.1f} GiB "
+                             f"(its first activation alone), and {free / 2**30:.1f} GiB are free: lower the processing "
+                             f"resolution (the default is {DEFAULT_PROCESSING_RESOLUTION})")

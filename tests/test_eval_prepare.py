@@ -32,6 +32,11 @@ def _depth(h, w, lo=0.5, hi=8.0, holes=0.2):
     return np.where(RNG.uniform(size=(h, w)) < holes, 0.0, d)
 
 
+def _out(tmp_path, name):
+    """An output folder beside the test's release folder (an output inside --src is refused)."""
+    return tmp_path.parent / f"{tmp_path.name}_{name}"
+
+
 def _prepare(dataset, src, out, *extra):
     assert prepare_main(["--dataset", dataset, "--src", str(src), "--out", str(out), *extra]) == 0
     return EvalSet(out)
@@ -115,7 +120,7 @@ def _nyu_bundles(folder, img):
 def test_prepare_nyu_hdf5(tmp_path):
     img = RNG.integers(0, 256, (3, 228, 304, 3), dtype=np.uint8)
     gt, hints = _nyu_bundles(tmp_path, img)
-    es = _prepare("nyu", tmp_path, tmp_path / "out", "--protocol", "marigold-dc")
+    es = _prepare("nyu", tmp_path, _out(tmp_path, "out"), "--protocol", "marigold-dc")
     assert es.names == ["0000", "0001", "0002"] and es.meta["processing_resolution"] == 768
     assert es.meta["protocol"]["name"] == "marigold-dc" and es.protocol.eval_crop is None
     s = es.load("0001")
@@ -150,7 +155,7 @@ def test_prepare_nyu_paper_protocol_official_images_mapped_hints_and_crop(tmp_pa
     full = _nyu_official(tmp_path, test_ndxs)
     crops = np.stack([nyu_crop_of(full[k - 1]) for k in test_ndxs])
     gt, hints = _nyu_bundles(tmp_path, crops)
-    es = _prepare("nyu", tmp_path, tmp_path / "out")  # the paper's protocol is the default
+    es = _prepare("nyu", tmp_path, _out(tmp_path, "out"))  # the paper's protocol is the default
     p = es.protocol
     assert es.meta["protocol"]["name"] == "paper" and p.processing_resolution == 0
     assert p.eval_resize == (240, 320) and p.eval_crop == (6, 8, 228, 304)
@@ -176,11 +181,11 @@ def test_prepare_nyu_paper_protocol_official_images_mapped_hints_and_crop(tmp_pa
 def test_prepare_nyu_paper_protocol_refuses_bundles_of_another_order(tmp_path, capsys):
     full = _nyu_official(tmp_path, [5, 2, 6])
     _nyu_bundles(tmp_path, np.stack([nyu_crop_of(full[k - 1]) for k in (2, 5, 6)]))
-    assert prepare_main(["--dataset", "nyu", "--src", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert prepare_main(["--dataset", "nyu", "--src", str(tmp_path), "--out", str(_out(tmp_path, "o"))]) == 2
     err = capsys.readouterr().err
     assert "bundle image 0 does not match official test image 5" in err
     (tmp_path / "splits.mat").unlink()
-    assert prepare_main(["--dataset", "nyu", "--src", str(tmp_path), "--out", str(tmp_path / "o2")]) == 2
+    assert prepare_main(["--dataset", "nyu", "--src", str(tmp_path), "--out", str(_out(tmp_path, "o2"))]) == 2
     assert "NYUv2 official splits not found" in capsys.readouterr().err
 
 
@@ -190,7 +195,7 @@ def test_prepare_nyu_missing_key_is_named(tmp_path, capsys):
     with h5py.File(tmp_path / "nyu_pred_with_500.h5", "w") as f:
         f["hints"] = np.zeros((1, 4, 4), np.float32)
     assert prepare_main(["--dataset", "nyu", "--protocol", "marigold-dc", "--src", str(tmp_path),
-                         "--out", str(tmp_path / "o")]) == 2
+                         "--out", str(_out(tmp_path, "o"))]) == 2
     assert "no dataset 'gt'" in capsys.readouterr().err
 
 
@@ -207,7 +212,7 @@ def test_prepare_scannet_frames_split_and_units(tmp_path):
         np.savetxt(src / scene / "intrinsic" / "intrinsic_depth.txt", np.diag([577.6, 578.7, 1, 1]))
     split = tmp_path / "split.txt"
     split.write_text("scene0707_00/0015\nscene0708_00/45\n")  # and both styles in the list
-    es = _prepare("scannet", src, tmp_path / "out", "--split", str(split))
+    es = _prepare("scannet", src, _out(tmp_path, "out"), "--split", str(split))
     assert es.names == ["scene0707_00_15", "scene0708_00_45"]
     s = es.load("scene0708_00_45")
     assert s.rgb.shape == (480, 640, 3)
@@ -233,7 +238,7 @@ def test_prepare_ibims_mat(tmp_path):
     savemat(tmp_path / "ibims1_core_mat" / "corridor_01.mat",
             {"data": {"rgb": rgb, "depth": depth, "mask_invalid": mask_invalid, "mask_transp": mask_transp,
                       "calib": calib, "edges": np.zeros((h, w), np.uint8)}})
-    es = _prepare("ibims", tmp_path, tmp_path / "out", "--num-points", "300")
+    es = _prepare("ibims", tmp_path, _out(tmp_path, "out"), "--num-points", "300")
     s = es.load("corridor_01")
     valid = (depth != 0) & (mask_invalid == 1) & (mask_transp == 1)
     np.testing.assert_array_equal(s.gt > 0, valid)
@@ -261,14 +266,14 @@ def test_prepare_void_lists(tmp_path):
         truth[f"{seq}_{ts}"] = (np.round(gt * 256) / 256, np.round(sp * 256) / 256)
     for k, v in lines.items():
         (root / "void_150" / f"test_{k}.txt").write_text("\n".join(v) + "\n")
-    es = _prepare("void150", root, tmp_path / "out")
+    es = _prepare("void150", root, _out(tmp_path, "out"))
     assert len(es) == 2
     for name, (gt, sp) in truth.items():
         s = es.load(name)
         np.testing.assert_allclose(s.gt, gt, atol=1e-6)
         np.testing.assert_allclose(s.sparse, sp, atol=1e-6)
         assert (s.sparse > 0).sum() == 150 and s.intrinsics[0, 0] == pytest.approx(514.6)
-    assert prepare_main(["--dataset", "void500", "--src", str(root), "--out", str(tmp_path / "o5")]) == 2  # absent
+    assert prepare_main(["--dataset", "void500", "--src", str(root), "--out", str(_out(tmp_path, "o5"))]) == 2  # absent
 
 
 def test_prepare_kitti_tree_filters_velodyne(tmp_path):
@@ -285,7 +290,7 @@ def test_prepare_kitti_tree_filters_velodyne(tmp_path):
     _png16(root / "velodyne_raw" / f"{stem.format('velodyne_raw')}.png", lidar, 256)
     (root / "intrinsics").mkdir()
     (root / "intrinsics" / f"{stem.format('image')}.txt").write_text("721.5377 0.0 596.5593 0.0 721.5377 149.854 0.0 0.0 1.0\n")
-    es = _prepare("kitti", tmp_path, tmp_path / "out")
+    es = _prepare("kitti", tmp_path, _out(tmp_path, "out"))
     s = es.load(stem.format("image"))
     assert s.rgb.shape == (352, 1216, 3) and es.meta["processing_resolution"] == 0
     np.testing.assert_allclose(s.gt, np.round(gt * 256) / 256, atol=1e-5)
@@ -307,14 +312,14 @@ def test_prepare_ddad_pregenerated(tmp_path):
     _png16(root / "hints" / "0000000000.png", hints, 256)
     (root / "intrinsics").mkdir()
     np.savetxt(root / "intrinsics" / "0000000000.txt", np.eye(3) * 2000)
-    es = _prepare("ddad", tmp_path, tmp_path / "out")
+    es = _prepare("ddad", tmp_path, _out(tmp_path, "out"))
     s = es.load("0000000000")
     assert s.gt.shape == (1216, 1936) and es.protocol.processing_size == (480, 768)  # the paper: 768x480
-    dc = _prepare("ddad", tmp_path, tmp_path / "out_dc", "--protocol", "marigold-dc")
+    dc = _prepare("ddad", tmp_path, _out(tmp_path, "out_dc"), "--protocol", "marigold-dc")
     assert dc.protocol.processing_resolution == 768 and dc.protocol.processing_size is None
     assert s.sparse[510, 959] == 0 and (s.sparse > 0).sum() == (hints > 0).sum() - 1
     np.testing.assert_allclose(s.gt, np.round(gt * 256) / 256, atol=1e-5)
-    meta = json.loads((tmp_path / "out" / "meta.json").read_text())
+    meta = json.loads((_out(tmp_path, "out") / "meta.json").read_text())
     assert meta["count"] == 1 and meta["dataset"] == "ddad"
 
 
@@ -322,5 +327,5 @@ def test_prepare_refuses_to_overwrite_and_names_missing_src(tmp_path, capsys):
     assert prepare_main(["--dataset", "synthetic", "--out", str(tmp_path / "s"), "--count", "1", "--size", "16x16"]) == 0
     assert prepare_main(["--dataset", "synthetic", "--out", str(tmp_path / "s"), "--count", "1", "--size", "16x16"]) == 2
     assert "already holds a prepared dataset" in capsys.readouterr().err
-    assert prepare_main(["--dataset", "kitti", "--src", str(tmp_path), "--out", str(tmp_path / "k")]) == 2
+    assert prepare_main(["--dataset", "kitti", "--src", str(tmp_path), "--out", str(_out(tmp_path, "k"))]) == 2
     assert "val_selection_cropped" in capsys.readouterr().err

@@ -10,7 +10,6 @@ readable one is used.
 
 from __future__ import annotations
 
-import errno
 import logging
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from ssd_jax.runtime import hosts
+from ssd_jax.runtime.errors import HideNoSpace, no_space
 
 from .config import TrainConfig, config_differences
 
@@ -54,28 +54,6 @@ def _damaged(error: BaseException) -> bool:
     return False
 
 
-def _no_space(error: BaseException | None) -> bool:
-    """Whether ``error`` or one it was raised from is ENOSPC (Orbax wraps errors of its threads)."""
-    seen = set()
-    while error is not None and id(error) not in seen:
-        seen.add(id(error))
-        if isinstance(error, OSError) and error.errno == errno.ENOSPC:
-            return True
-        if "No space left on device" in str(error):
-            return True
-        error = error.__cause__ or error.__context__
-    return False
-
-
-class _HideNoSpace(logging.Filter):
-    """Orbax logs a full disk from its save threads as ERRORs with tracebacks; the save raises one
-    named line for it instead. Other errors are logged as Orbax logs them."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        error = record.exc_info[1] if record.exc_info else None
-        return not (_no_space(error) or "No space left on device" in record.getMessage())
-
-
 def _all_finite(leaves: list) -> bool:
     """Whether every element of the float arrays ``leaves`` is finite, read on the host: each
     process reads one copy of each shard it holds (CPU arrays in place), then the processes
@@ -107,7 +85,7 @@ class TrainCheckpoints:
         if not _all_finite(leaves):
             raise TrainCheckpointError(f"the training state at step {step} holds NaN or inf (the run diverged?): not "
                                        f"saved; the older checkpoints in {self.directory} are kept")
-        quiet, absl_log = _HideNoSpace(), logging.getLogger("absl")
+        quiet, absl_log = HideNoSpace(), logging.getLogger("absl")
         absl_log.addFilter(quiet)
         try:
             self.manager.save(step, args=ocp.args.Composite(
@@ -115,7 +93,7 @@ class TrainCheckpoints:
                 meta=ocp.args.JsonSave(meta)), force=True)
             self.manager.wait_until_finished()
         except Exception as e:
-            if _no_space(e):
+            if no_space(e):
                 raise TrainCheckpointError(f"no space left on device while saving step {step} (in {self.directory})") from None
             raise
         finally:

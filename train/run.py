@@ -21,7 +21,8 @@ import jax
 
 from ssd_jax.checkpoint import CheckpointError
 from ssd_jax.runtime import compile_cache, cpu_process
-from ssd_jax.runtime.cli_logging import os_error_line, setup_logging
+from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.locks import LockedError
 from ssd_jax.runtime.paths import check_apart
 

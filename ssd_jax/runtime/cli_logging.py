@@ -9,6 +9,8 @@ from __future__ import annotations
 import logging
 import sys
 
+from .errors import HideNoSpace
+
 OWN_LOGGERS = ("ssd_jax", "train", "eval", "convert")
 
 
@@ -22,17 +24,12 @@ def setup_logging(verbose: bool = False, fmt: str = "%(message)s") -> None:
     root.setLevel(logging.INFO if verbose else logging.WARNING)
     for name in OWN_LOGGERS:
         logging.getLogger(name).setLevel(logging.INFO)
+    absl = logging.getLogger("absl")
+    if not any(isinstance(f, HideNoSpace) for f in absl.filters):
+        absl.addFilter(HideNoSpace())  # a full disk: the tool's own line names it
     if not verbose:
         for noisy in ("absl", "orbax", "jax"):
             logging.getLogger(noisy).setLevel(logging.WARNING)
-
-
-def os_error_line(e: OSError) -> str:
-    """One line for a failed read or write: the file, then the system's reason (``Permission
-    denied``, ``No space left on device``, ``Read-only file system``)."""
-    where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f)
-    reason = e.strerror or str(e) or type(e).__name__
-    return f"{where}: {reason}" if where else reason
 
 
 def quiet_aborted_reads() -> None:
@@ -51,3 +48,4 @@ def quiet_aborted_reads() -> None:
 
     hook._ssd_jax = True
     sys.unraisablehook = hook
+

@@ -27,9 +27,12 @@ def exclusive(target: str | Path, what: str):
     """Hold the lock of ``target`` (a file or folder, existing or not) while the block runs; raises
     :class:`LockedError` at once if another process holds it. ``what``: the tool, for the message."""
     path = lock_path(target)
-    path.parent.mkdir(parents=True, exist_ok=True)
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:  # named by the output, not by the lock file
+            raise OSError(e.errno, e.strerror, str(target)) from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

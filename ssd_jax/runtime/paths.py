@@ -25,8 +25,10 @@ def overlap(output: str | Path, input: str | Path) -> str | None:
     return None
 
 
-def check_apart(outputs: dict[str, str | Path | None], inputs: dict[str, str | Path | None], error: type[Exception]) -> None:
-    """Raise ``error`` naming the pair when an output is, lies inside, or holds an input.
+def check_apart(outputs: dict[str, str | Path | None], inputs: dict[str, str | Path | None], error: type[Exception],
+                may_hold: bool = False) -> None:
+    """Raise ``error`` naming the pair when an output is, lies inside, or (unless ``may_hold``:
+    the tool writes only its own file names there) holds an input.
 
     ``outputs`` and ``inputs``: ``{label: path}`` (e.g. ``{"--out": ...}``); None entries are skipped."""
     for out_label, out in outputs.items():
@@ -34,7 +36,7 @@ def check_apart(outputs: dict[str, str | Path | None], inputs: dict[str, str | P
             if out is None or inp is None:
                 continue
             how = overlap(out, inp)
-            if how:
+            if how and not (may_hold and how == "holds"):
                 raise error(f"{out_label} {out} {how} the input {in_label} {inp}: an output may not overlap an "
                             "input (choose another output path)")
 

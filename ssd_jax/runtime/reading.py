@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 
-
 MAX_JSON_BYTES = 64 * 2**20  # a config, a record, a safetensors index: kilobytes to a few MiB
 
 
