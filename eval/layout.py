@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import shutil
@@ -38,11 +39,20 @@ class Sample:
 
 
 def _atomic(path: Path, write) -> None:
-    """``write(file object)`` into a temporary file, then rename: no half-written file is left."""
+    """``write(file object)`` into memory, then a temporary file renamed: no half-written file is
+    left, and a full disk is an ``OSError`` naming ``path`` (numpy's and PIL's own short writes
+    say neither)."""
+    buffer = io.BytesIO()
+    write(buffer)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        write(f)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(buffer.getvalue())
+        os.replace(tmp, path)
+    except OSError as e:
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 PARTIAL_MARK = ".ssd-jax-prepare-partial"  # an eval.prepare in progress (meta.json marks a finished one)

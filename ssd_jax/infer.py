@@ -16,6 +16,7 @@ the image's resolution.
 from __future__ import annotations
 
 import argparse
+import io
 import os
 import sys
 import time
@@ -97,8 +98,9 @@ def _check_outputs(pairs, inputs: list[Path], force: bool, skip_existing: bool) 
 
 
 def _write_npy(path: Path, array: np.ndarray) -> None:
-    with open(path, "wb") as f:  # a file object: np.save does not append .npy to it
-        np.save(f, array, allow_pickle=False)
+    buffer = io.BytesIO()  # in memory first: numpy's short write on a full disk names no errno
+    np.save(buffer, array, allow_pickle=False)
+    path.write_bytes(buffer.getvalue())
 
 
 def _save_atomic(path: Path, write) -> None:
@@ -238,7 +240,8 @@ def _run(args, pairs, inputs, sampling) -> int:
             if vis:
                 _save_atomic(vis, lambda f: save_depth_png(f, depth))
         except OSError as e:
-            print(f"error: {image}: could not write its output ({os_error_line(e)})", file=sys.stderr)
+            print(f"error: {image}: could not write {out if not out.exists() or vis is None else vis} "
+                  f"({e.strerror or e})", file=sys.stderr)
             failed.append(image.name)
             continue
         print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "

@@ -88,3 +88,21 @@ def small_disk(tmp_path):
     yield make
     for folder in mounted:
         subprocess.run(["umount", "-l", str(folder)], check=False)
+
+
+@pytest.fixture
+def read_only_dir(tmp_path):
+    """A folder on a read-only filesystem (a tmpfs mounted ``ro``): every write there fails with
+    EROFS, for root too, as an unwritable folder does for a user. Needs root and mount(8), as on
+    this project's CI machines; elsewhere the test is skipped."""
+    import shutil
+    import subprocess
+
+    folder = tmp_path / "read_only"
+    folder.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=64k", "tmpfs", str(folder)],
+                       capture_output=True, text=True) if shutil.which("mount") else None
+    if r is None or r.returncode:
+        pytest.skip(f"cannot mount a read-only tmpfs here ({r.stderr.strip() if r else 'no mount(8)'})")
+    yield folder
+    subprocess.run(["umount", "-l", str(folder)], check=False)

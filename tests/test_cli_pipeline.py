@@ -290,7 +290,7 @@ def test_a_full_disk_is_one_samples_named_error_and_leaves_no_partial_file(setup
                        "--out", str(out), "--processing-resolution", "32"]) == 1
     err = capsys.readouterr().err
     for name in ("a", "b"):
-        assert f"error: {d / 'imgs' / name}.png: could not write its output ([Errno 28] No space left on device" in err
+        assert f"error: {d / 'imgs' / name}.png: could not write {out / name}.npy (No space left on device)" in err
     assert "2 of 2 sample(s) failed" in err and "Traceback" not in err
     assert list(out.iterdir()) == []
 
@@ -473,7 +473,11 @@ def test_an_input_too_large_for_free_memory_is_refused_before_it_runs(setup, mon
 
     assert memory.free_bytes(__import__("jax").devices()[0]) > 0
     pipe = Pipeline.from_checkpoint(setup / "ckpt", processing_resolution=48)
-    monkeypatch.setattr(memory, "free_bytes", lambda device: 1000)
+    monkeypatch.setattr(memory, "free_bytes", lambda device: 1000)  # the input alone does not fit: refused unbuilt
+    with pytest.raises(InputError, match=r"at processing size 48x32 the forward needs more than .* GiB \(its first "
+                                         r"activation alone\)"):
+        pipe(np.zeros((32, 48, 3), np.uint8), _sparse(32, 48))
+    monkeypatch.setattr(memory, "free_bytes", lambda device: 500_000)  # it does, the compiled forward does not
     with pytest.raises(InputError, match=r"at processing size 48x32 the forward needs .* GiB beyond the weights"):
         pipe(np.zeros((32, 48, 3), np.uint8), _sparse(32, 48))
     monkeypatch.undo()

@@ -111,6 +111,8 @@ def test_mask_variant_trains_exports_and_an_old_run_resumes_as_it(tmp_path, capl
     assert session.cfg.condition_mask and session.ssd_config.condition_mask
     assert loop.restore(session) == 2  # the 4-channel params and optimizer state restore into it
     assert session.trainable["conditional_decoder"]["condition_encoder"]["conv_in"]["kernel"].shape[2] == 4
+    (tmp_path / "w" / "config.json").unlink()
+    loop.record_config(session)  # written once the restore has passed, with the config the run resumed as
     assert json.loads((tmp_path / "w" / "config.json").read_text())["condition_mask"] is True
     session.ckpts.close()
 
@@ -508,7 +510,7 @@ def test_on_several_hosts_only_the_first_sets_a_damaged_checkpoint_aside(tmp_pat
 
 
 def test_a_workdir_holding_a_users_files_needs_force(tmp_path, capsys):
-    from train.loop import MARK, claim_workdir
+    from train.loop import MARK, WorkdirError, claim_workdir
     from train.run import main
 
     users = tmp_path / "users"
@@ -522,19 +524,22 @@ def test_a_workdir_holding_a_users_files_needs_force(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     assert main(["--workdir", str(tmp_path / "file"), *SMALL]) == 2
     assert "is a file, not a folder" in capsys.readouterr().err
-    claim_workdir(users, force=True)  # --force: marked as a run's, the user's files stay
-    assert (users / MARK).is_file() and (users / "notes.txt").read_text() == "the user's"
-    claim_workdir(users)  # from then on it is a run's workdir
+    assert claim_workdir(users, force=True) is False  # --force: allowed, nothing written yet
+    assert sorted(p.name for p in users.iterdir()) == ["notes.txt", "summary.json"]
+    (users / MARK).write_text("")  # what a run writes once its checks pass: from then on it is a run's workdir
+    claim_workdir(users)
     for fresh in (tmp_path / "new", tmp_path / "empty"):
         if fresh.name == "empty":
             fresh.mkdir()
-        claim_workdir(fresh)
-        assert sorted(p.name for p in fresh.iterdir()) == [MARK]
-    legacy = tmp_path / "legacy"  # a run's workdir from before the mark
+        assert claim_workdir(fresh) is True
+        assert not fresh.exists() or list(fresh.iterdir()) == []
+    legacy = tmp_path / "legacy"  # a run's workdir from before the mark: its config.json is a TrainConfig's
     (legacy / "checkpoints").mkdir(parents=True)
-    (legacy / "config.json").write_text("{}")
-    claim_workdir(legacy)
-    assert (legacy / MARK).is_file()
+    (legacy / "config.json").write_text(json.dumps({"name": "demo", "model": "tiny", "steps": 240}))
+    assert claim_workdir(legacy) is False
+    (legacy / "config.json").write_text("{}")  # config.json and checkpoints/ of another tool
+    with pytest.raises(WorkdirError, match="holds files train.run did not write"):
+        claim_workdir(legacy)
 
 
 def test_a_missing_data_folder_is_named_before_the_model_loads(tmp_path, capsys):

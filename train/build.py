@@ -98,7 +98,11 @@ def synthetic_scenes(cfg: TrainConfig, root: Path) -> Path:
             "size": format_size((h, w)), "seed": cfg.seed}
     done = root / SYNTHETIC_DONE
     if done.is_file():
-        have = json.loads(done.read_text())
+        try:
+            have = json.loads(done.read_text())
+        except (ValueError, RecursionError) as e:  # an empty or cut-off record: the folder's state is unknown
+            raise SystemExit(f"error: {done} is unreadable ({e}); remove {root} to write the synthetic scenes again, "
+                             "or set synthetic_dir= to another folder") from None
         if have != want:
             raise SystemExit(f"error: {root} holds synthetic scenes written with {have}, not {want}; "
                              "set synthetic_dir= to another folder")

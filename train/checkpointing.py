@@ -148,7 +148,10 @@ class TrainCheckpoints:
             try:
                 return (step, *self.restore(step, like_state))
             except Exception as e:  # Orbax raises many types for missing or truncated files
-                changed = None if _damaged(e) else self._state_changes(step, config)
+                if config is None:
+                    changed = None if _damaged(e) else ["the training state"]
+                else:  # by the stored config: without Orbax's tree metadata a changed tree reads as a missing file
+                    changed = self._state_changes(step, config)
                 if changed:
                     reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
                     raise TrainCheckpointError(
@@ -160,12 +163,9 @@ class TrainCheckpoints:
             raise self._none_readable(steps)
         return None
 
-    def _state_changes(self, step: int, config: TrainConfig | None) -> list[str] | None:
+    def _state_changes(self, step: int, config: TrainConfig) -> list[str] | None:
         """The differences between step ``step``'s stored config and ``config`` in the fields that
-        shape the training state; None (damaged) when they agree or the stored config is unreadable.
-        Without ``config`` every mismatch counts as a changed command, as before."""
-        if config is None:
-            return ["the training state"]
+        shape the training state; None (damaged) when they agree or the stored config is unreadable."""
         try:
             stored = self.meta(step).get("config")
         except Exception:  # the meta is damaged too

@@ -102,6 +102,18 @@ class TrainConfig:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
         if min(self.synthetic_size) < 8 or any(v % 8 for v in self.synthetic_size):
             raise ValueError(f"synthetic_size must be a multiple of 8 on both sides, got {format_size(self.synthetic_size)}")
+        if self.model not in ("tiny", "checkpoint"):
+            raise ValueError(f"model must be tiny or checkpoint, got {self.model!r}")
+        if self.data not in ("synthetic", "hypersim_vkitti"):
+            raise ValueError(f"data must be synthetic or hypersim_vkitti, got {self.data!r}")
+        if self.init and self.model != "checkpoint":
+            raise ValueError(f"--init is read only with model=checkpoint; the {self.name} preset trains a tiny random "
+                             "model: use --config paper (or model=checkpoint) to start from a checkpoint")
+        given = [k for k in ("hypersim", "vkitti", "hypersim_list") if getattr(self, k)]
+        if given and self.data != "hypersim_vkitti":
+            raise ValueError(f"{', '.join('--' + k.replace('_', '-') if k != 'hypersim_list' else k for k in given)} "
+                             f"is read only with data=hypersim_vkitti; the {self.name} preset trains on synthetic "
+                             "scenes: use --config paper (or data=hypersim_vkitti)")
         if self.dtype not in ("float32", "bfloat16"):
             raise ValueError(f"dtype must be float32 or bfloat16, got {self.dtype!r}")
 

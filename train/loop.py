@@ -15,6 +15,7 @@ import logging
 import os
 import shutil
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -206,7 +207,8 @@ class Stopped(Exception):
 
 
 class _StopRequests:
-    """While active, SIGTERM and SIGINT only set a flag; the loop stops at the next step boundary."""
+    """While active, a first SIGTERM or SIGINT only sets a flag: the loop stops at the next step
+    boundary and saves it. A SIGINT after that ends the process at once."""
 
     def __init__(self):
         self.signum: int | None = None
@@ -218,9 +220,13 @@ class _StopRequests:
         return self
 
     def _request(self, signum, frame):
-        if self.signum is not None and signum == signal.SIGINT:  # a second Ctrl-C: stop now
-            raise KeyboardInterrupt
-        self.signum = signum
+        if self.signum is None:
+            self.signum = signum
+            # A second Ctrl-C stops the process at once, by the signal's default action: a raised
+            # KeyboardInterrupt would wait for the step or save under way, or be caught on its way up.
+            signal.signal(signal.SIGINT, signal.SIG_DFL)
+            print(f"{signal.Signals(signum).name}: stopping at the end of this step, which is saved; Ctrl-C again "
+                  "stops at once (the checkpoints saved before are kept)", file=sys.stderr, flush=True)
 
     def __exit__(self, *exc):
         for sig, handler in self._before.items():

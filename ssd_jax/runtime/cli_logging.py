@@ -24,9 +24,10 @@ def setup_logging(verbose: bool = False, fmt: str = "%(message)s") -> None:
     root.setLevel(logging.INFO if verbose else logging.WARNING)
     for name in OWN_LOGGERS:
         logging.getLogger(name).setLevel(logging.INFO)
-    absl = logging.getLogger("absl")
-    if not any(isinstance(f, HideNoSpace) for f in absl.filters):
-        absl.addFilter(HideNoSpace())  # a full disk: the tool's own line names it
+    for name in ("absl", "asyncio"):  # a full disk: the tool's own line names it
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, HideNoSpace) for f in logger.filters):
+            logger.addFilter(HideNoSpace())
     if not verbose:
         for noisy in ("absl", "orbax", "jax"):
             logging.getLogger(noisy).setLevel(logging.WARNING)

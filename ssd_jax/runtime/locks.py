@@ -50,8 +50,9 @@ def exclusive(target: str | Path, what: str):
             break
         os.close(fd)  # the holder released and removed it after this process opened it: take the new one
     try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, str(os.getpid()).encode(), 0)
+        with contextlib.suppress(OSError):  # the holder's pid, for the message of a refused run (a full disk: none)
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, str(os.getpid()).encode(), 0)
         yield path
     finally:
         with contextlib.suppress(FileNotFoundError):

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ssd_jax.runtime.paths import inside
 from ssd_jax.runtime.reading import pil_to_rgb
 
 HYPERSIM_RELEASE_SIZE = (768, 1024)  # H, W of Marigold's preprocessed Hypersim
@@ -96,24 +97,38 @@ class Hypersim:
     def _from_csv(self, meta: Path) -> list[tuple[Path, Path]]:
         if not meta.is_file():
             raise DataError(f"Hypersim: no {meta} (expected Marigold's preprocessed layout)")
-        with open(meta, newline="") as f:
-            rows = list(csv.DictReader(f))
+        try:
+            with open(meta, newline="") as f:
+                rows = list(csv.DictReader(f))
+        except (UnicodeDecodeError, csv.Error, OSError) as e:
+            raise DataError(f"Hypersim: {meta} is not a readable CSV file ({e})") from None
         if not rows or "rgb_path" not in rows[0] or "depth_path" not in rows[0]:
             raise DataError(f"Hypersim: {meta} lacks rgb_path/depth_path columns")
-        return [(self.dir / r["rgb_path"], self.dir / r["depth_path"]) for r in rows
-                if r.get("included_in_public_release", "True") not in ("False", "false", "0")]
+        return [(self._listed(meta, n, r["rgb_path"]), self._listed(meta, n, r["depth_path"]))
+                for n, r in enumerate(rows, 2) if r.get("included_in_public_release", "True") not in ("False", "false", "0")]
+
+    def _listed(self, listing: Path, line: int, name: str | None) -> Path:
+        """A file a CSV or list names, inside the split folder (absolute paths and ``..`` are refused)."""
+        path = inside(self.dir, name) if name else None
+        if path is None:
+            raise DataError(f"Hypersim: {listing} line {line} names {name!r}, not a file inside {self.dir}")
+        return path
 
     def _from_list(self, path: Path) -> list[tuple[Path, Path]]:
         if not path.is_file():
             raise DataError(f"Hypersim: filename list {path} does not exist")
         items = []
-        for n, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            lines = path.read_text().splitlines()
+        except (UnicodeDecodeError, OSError) as e:
+            raise DataError(f"Hypersim: filename list {path} is not a readable text file ({e})") from None
+        for n, line in enumerate(lines, 1):
             parts = line.split()
             if not parts:
                 continue
             if len(parts) < 2:
-                raise DataError(f"Hypersim: {path} line {n} is not 'rgb_path depth_path': {line!r}")
-            items.append((self.dir / parts[0], self.dir / parts[1]))
+                raise DataError(f"Hypersim: {path} line {n} is not 'rgb_path depth_path': {line!r:.80}")
+            items.append((self._listed(path, n, parts[0]), self._listed(path, n, parts[1])))
         if not items:
             raise DataError(f"Hypersim: filename list {path} lists no samples")
         return items
