@@ -157,11 +157,10 @@ def test_a_checkpoint_without_its_tree_metadata_is_damaged_not_a_changed_command
     import logging
 
     import jax.numpy as jnp
+    import optax
 
     from train.checkpointing import TrainCheckpointError, TrainCheckpoints
     from train.config import PRESETS, to_dict
-
-    import optax
 
     cfg = PRESETS["demo"]
 
