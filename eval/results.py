@@ -26,8 +26,12 @@ def read_rows(path: Path) -> list[dict]:
     if not path.is_file():
         return []
     rows, bad = [], []
-    with open(path, newline="", errors="replace") as f:
-        lines = list(csv.DictReader(f))
+    try:
+        with open(path, newline="", errors="replace") as f:
+            lines = list(csv.DictReader(f))
+    except csv.Error as e:  # e.g. NUL bytes: not a CSV this program wrote
+        log.warning("%s is not a results CSV (%s): every image is scored again", path, e)
+        return []
     for i, r in enumerate(lines):
         problem = _row_problem(r)
         if problem is None:
