@@ -13,6 +13,9 @@ import json
 from pathlib import Path
 
 import numpy as np
+from safetensors import SafetensorError
+
+from ssd_jax.runtime.errors import os_error_line
 
 from . import reference_configs as rc
 from .torch_models import build_diffusers_model, randomize_vectors_
@@ -129,11 +132,22 @@ def build_parser():
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
-    if args.out.exists() and any(args.out.iterdir()):
-        raise SystemExit(f"error: {args.out} exists and is not empty")
-    make_random_pipeline(args.out, tiny=args.tiny, text_encoder=args.text_encoder,
-                         conditional_decoder=args.conditional_decoder, condition_mask=args.condition_mask)
-    write_demo_inputs(args.out / "demo")
+    if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
+        raise SystemExit(f"error: {args.out} exists and is not an empty folder")
+    existed = args.out.exists()
+    try:
+        make_random_pipeline(args.out, tiny=args.tiny, text_encoder=args.text_encoder,
+                             conditional_decoder=args.conditional_decoder, condition_mask=args.condition_mask)
+        write_demo_inputs(args.out / "demo")
+    except (OSError, SafetensorError) as e:  # an unwritable or full --out: what was written is removed
+        import shutil
+
+        for entry in (args.out.iterdir() if existed and args.out.is_dir() else ()):
+            shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink(missing_ok=True)
+        if not existed:
+            shutil.rmtree(args.out, ignore_errors=True)
+        reason = os_error_line(e) if isinstance(e, OSError) else str(e).splitlines()[0][:200]
+        raise SystemExit(f"error: {args.out}: {reason}") from None
     print(f"wrote random-weight pipeline folder {args.out} and demo inputs {args.out / 'demo'}")
     return 0
 

@@ -21,7 +21,7 @@ from ssd_jax.runtime.reading import read_json_object
 
 from .layout import EvalSet, LayoutError
 from .methods import SSD, Interpolation
-from .protocols import Protocol
+from .protocols import Protocol, ProtocolError
 from .results import STORED, RowWriter, read_rows, setting_order, summarize, sweep_curve, sweep_plot, table2
 from .sampling import SEED, sparse_from_gt
 
@@ -201,7 +201,10 @@ def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, pr
         pred, error = None, f"{type(e).__name__}: {e}"
     latency = time.perf_counter() - t0
     if pred is not None and protocol is not None:
-        pred = protocol.to_gt_grid(pred)
+        try:
+            pred = protocol.to_gt_grid(pred)
+        except ProtocolError as e:
+            pred, error = None, f"{type(e).__name__}: {e}"
     if pred is None:
         mae, rmse, n = float("nan"), float("nan"), int((gt > 0).sum())
     else:

@@ -208,7 +208,7 @@ def _frame_file(folder: Path, frame: str, suffixes: tuple[str, ...], what: str) 
     """``folder/<frame><suffix>``, the frame named as listed or in the other style: ScanNet's
     exporter writes ``343.png``, Marigold-DC's copy ``0343.png``."""
     names = [frame]
-    if frame.isdigit():
+    if frame.isascii() and frame.isdigit():
         names += [str(int(frame)), f"{int(frame):04d}"]
     for name in dict.fromkeys(names):
         for ext in suffixes:
@@ -232,7 +232,7 @@ def scannet(src: Path, split: Path | None = None, num_points: int = 500) -> Iter
             raise RawDataError(f"{depth_file} is {gt.shape[1]}x{gt.shape[0]}, expected 640x480")
         k_file = base / "intrinsic" / "intrinsic_depth.txt"
         k = read_intrinsics(k_file) if k_file.is_file() else None
-        name = str(int(frame)) if frame.isdigit() else frame
+        name = str(int(frame)) if frame.isascii() and frame.isdigit() else frame
         yield Sample(f"{scene}_{name}", np.asarray(rgb_img), sparse_from_gt(gt, num_points, SEED), gt, k)
 
 

@@ -89,8 +89,13 @@ class LayoutWriter:
                      "processing_resolution": protocol.processing_resolution, **meta}
         self.count = 0
         self.points: list[int] = []
+        self._names: set[str] = set()
 
     def write(self, s: Sample) -> None:
+        if s.name in self._names:
+            raise LayoutError(f"two samples of the release are named {s.name!r} (the same frame listed twice, or "
+                              "two files of one name): the second would replace the first")
+        self._names.add(s.name)
         h, w = s.sparse.shape
         gt_hw = self.protocol.gt_size((h, w))
         if s.rgb.shape != (h, w, 3) or s.rgb.dtype != np.uint8 or s.gt.shape != gt_hw:
@@ -166,6 +171,10 @@ class EvalSet:
         path = self.root / "rgb" / f"{name}.png"
         rgb = read_rgb(path, LayoutError)
         sparse, gt = (self._array(sub, name) for sub in ("sparse", "gt"))
+        try:
+            self.protocol.check_image(rgb.shape[:2])
+        except ProtocolError as e:
+            raise LayoutError(f"{self.root / 'meta.json'}: {e}") from None
         if sparse.shape != rgb.shape[:2] or gt.shape != self.protocol.gt_size(rgb.shape[:2]):
             raise LayoutError(f"{name}: rgb {rgb.shape[:2]}, sparse {sparse.shape}, gt {gt.shape} do not agree "
                               f"(the {self.protocol.name} protocol scores at {self.protocol.gt_size(rgb.shape[:2])})")

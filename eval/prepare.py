@@ -41,6 +41,8 @@ def samples(name: str, src: Path | None, args):
             h, w = parse_size(args.size)
         except ValueError as e:
             raise SystemExit(f"error: --size: {e}") from None
+        if max(h, w) > 4096:
+            raise SystemExit(f"error: --size {args.size}: the synthetic scenes are at most 4096 pixels on a side")
         return datasets.synthetic(args.count, (h, w), args.num_points or 500)
     if src is None:
         raise SystemExit(f"error: --src is required for --dataset {name}")
@@ -96,6 +98,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     setup_logging(args.verbose)
 
+    if args.num_points is not None and args.num_points < 1:
+        ap.error(f"--num-points must be >= 1, got {args.num_points} (leave it out for the dataset's default)")
+    if args.count < 1:
+        ap.error(f"--count must be >= 1, got {args.count}")
     protocol, expected = protocol_for(args.dataset, args.protocol), EXPECTED_COUNT[args.dataset]
     try:
         if args.src is not None:

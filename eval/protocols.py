@@ -91,6 +91,18 @@ class Protocol:
         except TypeError as e:
             raise ProtocolError(f"meta.json 'protocol' is not valid: {e}") from None
 
+    def check_image(self, image_hw: tuple[int, int]) -> None:
+        """Refuse an ``eval_resize`` beyond 4x the image's size (a hand-edited meta.json could make
+        every prediction gigabytes) and an ``eval_crop`` outside the grid it crops."""
+        grid = tuple(self.eval_resize) if self.eval_resize is not None else tuple(image_hw)
+        if self.eval_resize is not None and any(r > 4 * i for r, i in zip(grid, image_hw)):
+            raise ProtocolError(f"protocol eval_resize {format_size(grid)} is beyond 4x the {format_size(image_hw)} image")
+        if self.eval_crop is not None:
+            top, left, h, w = self.eval_crop
+            if top + h > grid[0] or left + w > grid[1]:
+                raise ProtocolError(f"protocol eval_crop {w}x{h} at (top {top}, left {left}) does not fit the "
+                                    f"{format_size(grid)} grid it crops")
+
     def gt_size(self, image_hw: tuple[int, int]) -> tuple[int, int]:
         """The size the GT must have for an image of ``image_hw``."""
         if self.eval_crop is not None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.paths import check_apart
 from ssd_jax.runtime.reading import read_json_object
 
-from .results import DATASET_TITLES, STORED, sweep_curve, sweep_plot, table2
+from .results import DATASET_TITLES, STORED, is_count, sweep_curve, sweep_plot, table2
 
 PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
 
@@ -112,6 +113,8 @@ def _check_summary(s: dict, path: Path) -> None:
     if s.get("algorithm") is not None and not isinstance(s["algorithm"], str):
         raise ReportError(f"{path}: 'algorithm' is not a string")
     for setting, entry in s["settings"].items():
+        if setting != STORED and not is_count(setting):
+            raise ReportError(f"{path}: setting {setting!r} is neither {STORED!r} nor a point count")
         ok = isinstance(entry, dict) and all(isinstance(entry.get(k), (int, float)) for k in ("mae", "rmse"))
         if not ok:
             raise ReportError(f"{path}: settings[{setting!r}] has no numeric mae and rmse")
@@ -158,8 +161,44 @@ def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | 
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         parts += ["\n".join(lines) + "\n", f"![sweep](sweep_{dataset}.png)\n"]
     text = "\n".join(parts)
-    (out / "report.md").write_text(text)
+    tmp = out / ".report.md.partial"
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, out / "report.md")
+    finally:
+        tmp.unlink(missing_ok=True)
+    (out / MARK).write_text("written by eval.report: its report.md and sweep_*.png are replaced by the next report\n")
     return text
+
+
+MARK = ".ssd-jax-report"
+
+
+def check_out(out: Path, force: bool) -> None:
+    """``--out`` may hold the user's other files, but a ``report.md`` or ``sweep_*.png`` there that
+    eval.report did not write (no mark) is replaced only with ``--force``."""
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"--out {out} is a file, not a folder (the report writes report.md and plots into it)")
+    if not out.is_dir() or (out / MARK).exists() or force:
+        return
+    ours = sorted(p.name for p in out.iterdir() if p.name == "report.md" or (p.name.startswith("sweep_") and p.suffix == ".png"))
+    if ours:
+        raise ReportError(f"--out {out} holds {', '.join(ours[:3])}, which eval.report did not write; use another "
+                          "folder, or pass --force to replace them")
+
+
+def check_unique(summaries: list[dict], folders: list[Path]) -> None:
+    """Two runs of one method name on one dataset with a setting in common would share a table cell
+    (or a sweep's curve): refuse, naming both."""
+    seen: dict[tuple[str, str, str], Path] = {}
+    for s, folder in zip(summaries, folders):
+        for setting in s["settings"]:
+            key = (s["method"], s["dataset"], STORED if setting == STORED else "sweep")
+            if key in seen and seen[key] != folder:
+                raise ReportError(f"{seen[key]} and {folder} are both {s['method']!r} on {s['dataset']}"
+                                  f"{'' if setting == STORED else ' (a sweep)'}: one would hide the other; give each "
+                                  "run its own name (eval.run --name NAME)")
+            seen[key] = folder
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,6 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--paper-row", action="append", default=[], metavar="NAME=KEY",
                     help="compare the run named NAME with the paper's row KEY (keys: see eval/paper_results.json, "
                          "e.g. ssd-low-density); repeatable")
+    ap.add_argument("--force", action="store_true",
+                    help="replace a report.md or sweep_*.png in --out that eval.report did not write")
     return ap
 
 
@@ -185,10 +226,10 @@ def main(argv=None) -> int:
             ap.error(f"--paper-row: no paper row {key!r} (rows: {', '.join(paper['methods'])})")
         rows[name] = key
     try:
-        if args.out.exists() and not args.out.is_dir():
-            raise ReportError(f"--out {args.out} is a file, not a folder (the report writes report.md and plots into it)")
+        check_out(args.out, args.force)
         check_apart({"--out": args.out}, {f"folder #{i + 1}": f for i, f in enumerate(args.folders)}, ReportError, may_hold=True)
         summaries = load_summaries(args.folders)
+        check_unique(summaries, args.folders)
         text = build_report(summaries, args.out, rows)
     except ReportError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -19,6 +19,11 @@ DATASET_TITLES = {"nyu": "NYUv2", "scannet": "ScanNet", "ibims": "iBims-1", "voi
                   "synthetic": "Synthetic"}
 
 
+def is_count(text: str) -> bool:
+    """Whether a setting names a point count (ASCII digits: ``"²".isdigit()`` is true too)."""
+    return text.isascii() and text.isdigit()
+
+
 def read_rows(path: Path) -> list[dict]:
     """Rows of a results CSV. A row that is not one this program writes (a field that is not a
     number, a negative error or count, an unknown setting) is named in a warning and dropped, so
@@ -50,7 +55,7 @@ def _row_problem(r: dict) -> str | None:
     """Why a CSV row is not a result row, or None."""
     if any(r.get(k) is None for k in FIELDS[:-1]):
         return "fields missing"
-    if not r["name"] or not (r["setting"] == STORED or r["setting"].isdigit()):
+    if not r["name"] or not (r["setting"] == STORED or is_count(r["setting"])):
         return f"setting {r['setting']!r}"
     for key, kind in (("num_points", int), ("n_pixels", int), ("mae", float), ("rmse", float), ("latency_s", float)):
         try:
@@ -118,7 +123,7 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def setting_order(settings) -> list[str]:
-    return sorted(settings, key=lambda s: (s != STORED, int(s) if s.isdigit() else 0))
+    return sorted(settings, key=lambda s: (s != STORED, int(s) if is_count(s) else 0))
 
 
 def _f(x: float) -> str:
@@ -164,9 +169,14 @@ def sweep_plot(path: Path, curves: dict[str, list[tuple[int, float, float]]], ti
             ax.grid(True, which="both", alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    tmp = path.with_name(f".{path.name}.partial")
+    try:  # renamed when whole: a full disk leaves the old plot or none
+        fig.savefig(tmp, dpi=100, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
 
 
 def sweep_curve(summary: dict) -> list[tuple[int, float, float]]:
-    return [(int(s), v["mae"], v["rmse"]) for s, v in summary["settings"].items() if s.isdigit()]
+    return [(int(s), v["mae"], v["rmse"]) for s, v in summary["settings"].items() if is_count(s)]

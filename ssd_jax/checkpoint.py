@@ -142,6 +142,12 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
         config = SSDConfig.from_dict(meta["config"])
     except (ConfigError, KeyError, TypeError, AttributeError) as e:
         raise CheckpointError(f"checkpoint {path}: its meta holds no valid model config ({type(e).__name__}: {e})") from None
+    shapes = inference_param_shapes(config)
+    params = _restore_as(path, shapes)
+    if params is not None:
+        return params, config
+    # It does not restore as its meta describes: find out why, and say it.
+    _check_stored_sizes(path, shapes)
     try:
         with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
             restored = ckpt.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
@@ -159,7 +165,56 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     if mismatched:
         raise CheckpointError(f"checkpoint {path}: its params do not match the model its meta describes "
                               f"({len(mismatched)} difference(s), e.g. {'; '.join(mismatched[:3])})")
-    return dict(params), config
+    return dict(params), config  # it restores only without a target (an older Orbax layout): as it is
+
+
+def _restore_as(path: Path, shapes: Mapping) -> dict | None:
+    """The params restored into exactly the tree and shapes of the model (so nothing larger than
+    the model is ever allocated, and a mismatch is refused by Orbax before any array is read), as
+    numpy float32 arrays; None when they do not restore so (the caller names the reason)."""
+    import orbax.checkpoint as ocp
+
+    try:
+        device = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])  # host memory, as numpy arrays are
+    except RuntimeError:  # a process limited to accelerators (JAX_PLATFORMS)
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree_util.tree_map(lambda s: jax.ShapeDtypeStruct(s.shape, np.float32, sharding=device), dict(shapes))
+    try:
+        with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
+            restored = ckpt.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore(target)))
+    except Exception:  # a damaged file, another tree or other shapes
+        return None
+    return jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), dict(restored["params"]))
+
+
+def _check_stored_sizes(path: Path, shapes: Mapping) -> None:
+    """Refuse, before anything is restored, an array whose stored metadata claims more elements
+    than the model's array of that name (or than the model's largest, for a name it lacks): a
+    file of kilobytes may claim gigabytes. Other mismatches are named after the restore."""
+    import logging
+
+    import orbax.checkpoint as ocp
+    from flax import traverse_util
+
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.ERROR)  # Orbax warns that a composite's item has no step metadata of its own
+    try:
+        with ocp.StandardCheckpointer() as ckpt:
+            stored = ckpt.metadata(path / "params").item_metadata
+        claimed = {"/".join(map(str, k)): tuple(v.shape) for k, v in traverse_util.flatten_dict(dict(stored)).items()
+                   if hasattr(v, "shape")}
+    except Exception:  # unreadable metadata: the restore below names the damage
+        return
+    finally:
+        absl.setLevel(level)
+    want = {"/".join(k): int(np.prod(v.shape)) for k, v in traverse_util.flatten_dict(dict(shapes)).items()}
+    largest = max(want.values(), default=0)
+    for key, shape in claimed.items():
+        count = int(np.prod(shape, dtype=np.float64))
+        if count > want.get(key, largest):
+            raise CheckpointError(f"checkpoint {path}: array {key} claims shape {shape} ({count} elements), more than "
+                                  f"the model its meta describes holds ({want.get(key, largest)}): not read")
 
 
 def _shape_mismatches(params: Mapping, shapes: Mapping) -> list[str]:

@@ -269,6 +269,14 @@ class UNetConfig:
             value = _as_tuple(getattr(self, name), n, name)
             if any(isinstance(v, (list, tuple)) for v in value):
                 raise ConfigError(f"UNet {name} with nested per-layer values is not implemented by ssd_jax")
+        if any(c % self.norm_num_groups for c in self.block_out_channels):
+            raise ConfigError(f"UNet block_out_channels {self.block_out_channels} not divisible by norm_num_groups "
+                              f"{self.norm_num_groups}")
+        if self.downsample_padding not in (0, 1):
+            raise ConfigError(f"UNet downsample_padding={self.downsample_padding!r} is not implemented (0 or 1)")
+        if len(set(self.cross_attention_dim_tuple)) > 1:
+            raise ConfigError(f"UNet cross_attention_dim={self.cross_attention_dim!r}: one context width per block is "
+                              "not implemented (every block attends to the one text embedding)")
         for c, h in zip(self.block_out_channels, self.heads_per_block):
             if c % h:
                 raise ConfigError(f"UNet block width {c} is not divisible by its {h} attention heads")

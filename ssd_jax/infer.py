@@ -7,7 +7,8 @@
 Folder mode: ``--image DIR --sparse DIR --out DIR [--vis DIR]`` pairs ``DIR/name.png`` (or
 .jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and ``VIS/name.png``); a sample
 that fails is named and the rest go on (exit 1). An output that is an input is refused; an
-existing one needs ``--force`` (or, folder mode, ``--skip-existing`` to continue a run). Outputs
+existing one needs ``--force`` (or, folder mode, ``--skip-existing`` to continue a run: a sample's
+missing outputs are written, an existing one is never replaced). Outputs
 are written whole or not at all (a temporary file, renamed).
 SPARSE is ``[H, W]`` float metres, 0 where missing; the output is float32 ``[H, W]`` metres at
 the image's resolution.
@@ -90,7 +91,7 @@ def _check_outputs(pairs, inputs: list[Path], force: bool, skip_existing: bool) 
         existing = [o for o in outputs if o.exists()]
         if existing and skip_existing and all(o.exists() for o in outputs):
             continue
-        if existing and not force and not skip_existing:  # --skip-existing redoes a sample left half-written
+        if existing and not force and not skip_existing:  # --skip-existing writes a half-done sample's missing outputs
             raise UsageError(f"{existing[0]} exists; pass --force to replace it"
                              + (" or --skip-existing to continue a folder run" if len(pairs) > 1 else ""))
         todo.append(sample)
@@ -229,19 +230,20 @@ def _run(args, pairs, inputs, sampling) -> int:
                   "nothing written", file=sys.stderr)
             failed.append(image.name)
             continue
-        appeared = [o for o in (out, vis) if o is not None and o.exists() and not args.force and not args.skip_existing]
-        if appeared:  # written by another program while this one ran: not replaced without --force
-            print(f"error: {image}: {appeared[0]} appeared while this run went on; it is not replaced (--force "
+        writes = [(o, w) for o, w in ((out, _write_npy), (vis, save_depth_png)) if o is not None]
+        existing = [o for o, _ in writes if o.exists()]
+        if existing and args.skip_existing and not args.force:  # a sample left half-done: only what is missing
+            writes = [(o, w) for o, w in writes if o not in existing]
+        elif existing and not args.force:  # written by another program while this one ran: not replaced
+            print(f"error: {image}: {existing[0]} appeared while this run went on; it is not replaced (--force "
                   "replaces it)", file=sys.stderr)
             failed.append(image.name)
             continue
         try:
-            _save_atomic(out, lambda f: _write_npy(f, depth))
-            if vis:
-                _save_atomic(vis, lambda f: save_depth_png(f, depth))
+            for o, write in writes:
+                _save_atomic(o, lambda f, write=write: write(f, depth))
         except OSError as e:
-            print(f"error: {image}: could not write {out if not out.exists() or vis is None else vis} "
-                  f"({e.strerror or e})", file=sys.stderr)
+            print(f"error: {image}: could not write {o} ({e.strerror or e})", file=sys.stderr)
             failed.append(image.name)
             continue
         print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "

@@ -172,10 +172,10 @@ class Sampling:
     seed: int = 2024  # Marigold-DC's default
 
     def __post_init__(self):
-        for name, low in (("steps", 1), ("ensemble", 1), ("seed", 0)):
+        for name, low, high in (("steps", 1, 100_000), ("ensemble", 1, 10_000), ("seed", 0, 2**32 - 1)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise InputError(f"{name} must be an integer >= {low}, got {value!r}")
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
+                raise InputError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
 
 
 class Pipeline:
@@ -231,9 +231,11 @@ class Pipeline:
                     break
             else:
                 need, free = short
-                raise InputError(f"at processing size {format_size(size)} the forward needs {need / 2**30:.1f} GiB "
-                                 f"beyond the weights, and {free / 2**30:.1f} GiB are free: lower the processing "
-                                 f"resolution (the default is {DEFAULT_PROCESSING_RESOLUTION})")
+                members = f" for {self.sampling.ensemble} ensemble members" if self.method in MULTISTEP else ""
+                fix = "lower the processing resolution" + (" or --ensemble" if self.method in MULTISTEP else "")
+                raise InputError(f"at processing size {format_size(size)} the forward{members} needs "
+                                 f"{need / 2**30:.1f} GiB beyond the weights, and {free / 2**30:.1f} GiB are free: "
+                                 f"{fix} (the default resolution is {DEFAULT_PROCESSING_RESOLUTION})")
             self._compiled[key] = compiled
         return self._compiled[key]
 

@@ -80,7 +80,7 @@ def test_infer_e2e_ls_needs_the_plain_decoder(setup, tmp_path, capsys):
     assert np.abs(np.load(tmp_path / "mls7.npy") - a).max() > 1e-4  # another x_T
     capsys.readouterr()
     assert infer_main([*mls, "--steps", "0", "--out", str(tmp_path / "bad.npy")]) == 2
-    assert "--steps must be an integer >= 1, got 0" in capsys.readouterr().err
+    assert "--steps must be an integer in [1, 100000], got 0" in capsys.readouterr().err
     assert infer_main([*mls, "--steps", "5000", "--out", str(tmp_path / "bad.npy")]) == 2
     assert "sampling steps must be in [1, 1000], got 5000" in capsys.readouterr().err
     assert infer_main([*mls, "--checkpoint", str(d / "ckpt"), "--out", str(tmp_path / "bad.npy")]) == 2

@@ -62,6 +62,11 @@ def test_sizes_and_values_a_config_claims_are_checked_before_anything_is_built(s
         "scale 0": (_config_edit("vae", scaling_factor=0), "scaling_factor=0 must be > 0"),
         "nested": (lambda d: (d / "unet" / "config.json").write_text("[" * 100_000 + "]" * 100_000),
                    "unet/config.json is not valid JSON: nested too deeply"),
+        "digits": (lambda d: (d / "unet" / "config.json").write_text('{"in_channels": ' + "9" * 5000 + "}"),
+                   "unet/config.json is not valid JSON: Exceeds the limit (4300 digits)"),
+        "groups": (_config_edit("unet", norm_num_groups=7), "not divisible by norm_num_groups 7"),
+        "padding": (_config_edit("unet", downsample_padding=3), "downsample_padding=3 is not implemented (0 or 1)"),
+        "contexts": (_config_edit("unet", cross_attention_dim=[32, 64, 64]), "one context width per block is not"),
     }
     for name, (edit, message) in cases.items():
         code, err, seconds = _convert(_edited(src, tmp_path, name, edit), tmp_path / f"out_{name}", capsys)
@@ -231,3 +236,59 @@ def test_training_lists_are_read_or_named_and_stay_in_their_folder(tmp_path):
     (tmp_path / "list.txt").write_text("/etc/hostname a.png\n")
     with pytest.raises(DataError, match="line 1 names '/etc/hostname'"):
         Hypersim(tmp_path / "hs", filenames=tmp_path / "list.txt")
+
+
+def test_a_checkpoint_array_claiming_more_than_its_model_is_not_read(src, tmp_path, capsys):
+    """An array's stored metadata (zarr, as Orbax writes without OCDBT) may claim gigabytes in a
+    file of kilobytes: it is refused from the metadata, before the restore allocates it."""
+    import orbax.checkpoint as ocp
+
+    from ssd_jax.checkpoint import CheckpointError, load_checkpoint
+
+    code, err, _ = _convert(src, tmp_path / "ckpt", capsys)
+    assert code == 0, err
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as c:
+        r = c.restore((tmp_path / "ckpt").resolve(), args=ocp.args.Composite(params=ocp.args.StandardRestore(),
+                                                                              meta=ocp.args.JsonRestore()))
+    handler = ocp.CompositeCheckpointHandler(params=ocp.StandardCheckpointHandler(use_ocdbt=False),
+                                             meta=ocp.JsonCheckpointHandler())
+    with ocp.Checkpointer(handler) as c:
+        c.save((tmp_path / "zarr").resolve(), args=ocp.args.Composite(params=ocp.args.StandardSave(r["params"]),
+                                                                      meta=ocp.args.JsonSave(r["meta"])))
+    params, _ = load_checkpoint(tmp_path / "zarr")  # this layout loads as it is
+    assert params["text_embedding"].shape == (77, 32)
+    zarray = tmp_path / "zarr" / "params" / "text_embedding" / ".zarray"
+    meta = json.loads(zarray.read_text())
+    zarray.write_text(json.dumps({**meta, "shape": [7_700_000, 32], "chunks": [7_700_000, 32]}))  # 0.9 GiB claimed
+    with pytest.raises(CheckpointError, match=r"array text_embedding claims shape \(7700000, 32\) \(246400000 "
+                                              r"elements\), more than the model its meta describes holds \(2464\)"):
+        load_checkpoint(tmp_path / "zarr")
+
+
+def test_a_prepared_sets_protocol_and_a_releases_names_are_checked(tmp_path, capsys):
+    from eval.layout import EvalSet, LayoutError
+
+    assert prepare_main(["--dataset", "synthetic", "--out", str(tmp_path / "s"), "--count", "1", "--size", "32x24"]) == 0
+    meta = json.loads((tmp_path / "s" / "meta.json").read_text())
+    for change, message in (({"eval_resize": [20000, 20000]}, "eval_resize 20000x20000 is beyond 4x the 32x24 image"),
+                            ({"eval_crop": [10, 0, 24, 32]}, "eval_crop 32x24 at (top 10, left 0) does not fit")):
+        (tmp_path / "s" / "meta.json").write_text(json.dumps({**meta, "protocol": {**meta["protocol"], **change}}))
+        with pytest.raises(LayoutError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            EvalSet(tmp_path / "s").load("0000")
+
+    scans = tmp_path / "scans" / "scene0000_00"  # one frame listed twice, in ScanNet's two namings
+    for sub in ("color", "depth"):
+        (scans / sub).mkdir(parents=True)
+    Image.fromarray(np.zeros((480, 640, 3), np.uint8)).save(scans / "color" / "343.jpg")
+    Image.fromarray(np.full((480, 640), 1000, np.uint16)).save(scans / "depth" / "343.png")
+    (tmp_path / "split.txt").write_text("scene0000_00/343\nscene0000_00/0343\n")
+    code = prepare_main(["--dataset", "scannet", "--src", str(tmp_path / "scans"), "--split", str(tmp_path / "split.txt"),
+                         "--out", str(tmp_path / "sn")])
+    assert code == 2 and "two samples of the release are named 'scene0000_00_343'" in capsys.readouterr().err
+    assert not (tmp_path / "sn").exists()
+    for extra, message in ((["--num-points", "0"], "--num-points must be >= 1"), (["--count", "-3"], "--count must be >= 1"),
+                           (["--size", "60000x60000"], "at most 4096 pixels on a side")):
+        with pytest.raises(SystemExit) as e:
+            prepare_main(["--dataset", "synthetic", "--out", str(tmp_path / "x"), *extra])
+        assert e.value.code == 2 or message in str(e.value.code), extra
+        assert message in capsys.readouterr().err + str(e.value.code), extra

@@ -395,3 +395,64 @@ def test_damaged_records_in_a_workdir_or_a_results_folder_are_named(tmp_path, ca
     assert report_main([str(run), "--out", str(run / "report")]) == 2
     assert "lies inside the input folder #1" in capsys.readouterr().err
     assert report_main([str(run), "--out", str(tmp_path / "rep")]) == 0 and os.path.isfile(tmp_path / "rep" / "report.md")
+
+
+def test_skip_existing_writes_only_what_is_missing(world, tmp_path):
+    mine = tmp_path / "mine.npy"
+    np.save(mine, np.arange(6))  # the user's own file where the output goes
+    before = hashes(mine)
+    assert _infer(world, mine, "--vis", str(tmp_path / "v.png"), "--skip-existing") == 0
+    assert hashes(mine) == before and (tmp_path / "v.png").is_file()
+
+
+def test_eval_report_keeps_files_it_did_not_write_and_refuses_runs_that_would_hide_each_other(world, tmp_path, capsys):
+    from eval.report import main as report_main
+
+    for name in ("a", "b"):
+        assert eval_main(["--data", str(world / "data"), "--method", "interpolation", "--out", str(tmp_path / name),
+                          "--no-progress"]) == 0
+    capsys.readouterr()
+    assert report_main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "rep")]) == 2
+    assert "are both 'interpolation' on synthetic: one would hide the other" in capsys.readouterr().err
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "report.md").write_text("the user's notes")
+    assert report_main([str(tmp_path / "a"), "--out", str(docs)]) == 2
+    assert "holds report.md, which eval.report did not write" in capsys.readouterr().err
+    assert (docs / "report.md").read_text() == "the user's notes"
+    assert report_main([str(tmp_path / "a"), "--out", str(docs), "--force"]) == 0
+    assert report_main([str(tmp_path / "a"), "--out", str(docs)]) == 0  # its own report from then on
+    assert (docs / "report.md").read_text().startswith("# Depth completion results")
+
+
+def test_seeds_sizes_and_old_scene_folders_are_checked(world, tmp_path, capsys):
+    from train.build import synthetic_scenes
+    from train.config import PRESETS, apply_overrides
+    from train.data.synthetic import write_hypersim_layout, write_vkitti_layout
+
+    with pytest.raises(SystemExit) as e:
+        train_main(["--workdir", str(tmp_path / "w"), "seed=18446744073709551616"])
+    assert e.value.code == 2 and "seed must be < 2^31" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        train_main(["--workdir", str(tmp_path / "w"), "synthetic_size=60000x60000"])
+    assert e.value.code == 2 and "at most 2048 on each side" in capsys.readouterr().err
+    assert _infer(world, tmp_path / "d.npy", "--method", "marigold-ls", "--steps", "1", "--seed", str(2**64)) == 2
+    assert "seed must be an integer in [0, 4294967295]" in capsys.readouterr().err
+    legacy = tmp_path / "legacy"  # scenes of an earlier version (no complete.json), at 64x64
+    write_hypersim_layout(legacy / "hypersim", "train", 2, 64, 64, 0)
+    write_hypersim_layout(legacy / "hypersim", "val", 1, 64, 64, 0)
+    write_vkitti_layout(legacy / "vkitti", 1, 64, 64, 0)
+    cfg = apply_overrides(PRESETS["demo"], ["synthetic_size=32x32"])
+    with pytest.raises(SystemExit, match="synthetic scenes of an earlier version at 64x64, not 32x32"):
+        synthetic_scenes(cfg, legacy)
+    assert not (legacy / "complete.json").exists()
+
+
+def test_the_other_tools_name_an_unwritable_out(read_only_dir, capsys):
+    from convert.make_random import main as make_random_main
+    from train.ablation import main as ablation_main
+
+    with pytest.raises(SystemExit, match="Read-only file system"):
+        make_random_main(["--out", str(read_only_dir / "m"), "--tiny"])
+    assert ablation_main(["--out", str(read_only_dir / "a")]) == 2
+    assert "Read-only file system" in capsys.readouterr().err

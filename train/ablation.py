@@ -26,6 +26,8 @@ from ssd_jax.checkpoint import CheckpointError, load_checkpoint
 from ssd_jax.configs import VARIANTS
 from ssd_jax.runtime import compile_cache, cpu_process
 from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.runtime.errors import os_error_line
+from ssd_jax.runtime.locks import LockedError
 from ssd_jax.variants import parse_variants
 
 from .build import build_datasets
@@ -133,6 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except OSError as e:  # an unwritable or full --out
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
+
+
+def _main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose)
@@ -164,7 +174,7 @@ def main(argv=None) -> int:
         except Stopped as e:
             print(str(e), flush=True)
             return 128 + e.signum
-        except (TrainCheckpointError, CheckpointError, WorkdirError, DataError) as e:
+        except (TrainCheckpointError, CheckpointError, WorkdirError, DataError, LockedError) as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
     (out / "ablation.json").write_text(json.dumps({"steps": base.steps, "densities": densities, "results": results},

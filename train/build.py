@@ -90,6 +90,21 @@ def _late_fusion_start(cfg: TrainConfig) -> tuple[dict, SSDConfig]:
 SYNTHETIC_DONE = "complete.json"  # written last: what the folder holds
 
 
+def _legacy_scenes(root: Path) -> tuple[int, int] | None:
+    """(H, W) of the first training image of an earlier version's scenes; None when unreadable."""
+    from PIL import Image
+
+    try:
+        import csv
+
+        with open(root / "hypersim" / "train" / "filename_meta_train.csv", newline="") as f:
+            first = next(csv.DictReader(f))
+        with Image.open(root / "hypersim" / "train" / first["rgb_path"]) as im:
+            return im.size[1], im.size[0]
+    except Exception:  # any damage: the caller refuses the folder by name
+        return None
+
+
 def synthetic_scenes(cfg: TrainConfig, root: Path) -> Path:
     """The demo's synthetic scenes at ``root``, written on first use into a hidden sibling and
     renamed when complete, so a killed first run leaves nothing half-written to train on."""
@@ -110,6 +125,11 @@ def synthetic_scenes(cfg: TrainConfig, root: Path) -> Path:
     legacy = [root / "hypersim" / "train" / "filename_meta_train.csv", root / "hypersim" / "val" / "filename_meta_val.csv",
               root / "vkitti"]
     if all(p.exists() for p in legacy):  # written before complete.json, by this same command
+        found = _legacy_scenes(root)
+        if found != (h, w):
+            raise SystemExit(f"error: {root} holds synthetic scenes of an earlier version at "
+                             f"{format_size(found) if found else 'an unreadable size'}, not {format_size((h, w))}; "
+                             "set synthetic_dir= to another folder")
         log.info("%s: synthetic scenes of an earlier version, taken as complete", root)
         done.write_text(json.dumps(want))
         return root

@@ -100,6 +100,10 @@ class TrainConfig:
         for name in ("adam_b1", "adam_b2"):
             if not 0 <= getattr(self, name) < 1:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
+        if self.seed > 2**31 - 1:
+            raise ValueError(f"seed must be < 2^31, got {self.seed}")
+        if max(self.synthetic_size) > 2048:
+            raise ValueError(f"synthetic_size must be at most 2048 on each side, got {format_size(self.synthetic_size)}")
         if min(self.synthetic_size) < 8 or any(v % 8 for v in self.synthetic_size):
             raise ValueError(f"synthetic_size must be a multiple of 8 on both sides, got {format_size(self.synthetic_size)}")
         if self.model not in ("tiny", "checkpoint"):

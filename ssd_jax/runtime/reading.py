@@ -20,12 +20,18 @@ def read_json_object(path: str | Path, error: type[Exception] = ValueError, what
     path = Path(path)
     name = f"{what} {path}" if what else str(path)
     try:
-        if path.stat().st_size > MAX_JSON_BYTES:
-            raise error(f"{name} is {path.stat().st_size / 2**20:.0f} MiB: not a config or record this tool reads "
-                        f"(at most {MAX_JSON_BYTES // 2**20} MiB)")
+        size = path.stat().st_size
+    except OSError as e:
+        raise error(f"{name} cannot be read ({e.strerror or e})") from None
+    if size > MAX_JSON_BYTES:
+        raise error(f"{name} is {size / 2**20:.0f} MiB: not a config or record this tool reads "
+                    f"(at most {MAX_JSON_BYTES // 2**20} MiB)")
+    try:
         raw = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise error(f"{name} is not valid JSON: {e}") from None
+    except ValueError as e:  # e.g. an integer of more than 4300 digits
+        raise error(f"{name} is not valid JSON: {str(e).splitlines()[0][:120]}") from None
     except RecursionError:
         raise error(f"{name} is not valid JSON: nested too deeply") from None
     except OSError as e:
