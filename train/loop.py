@@ -135,8 +135,8 @@ def record_config(s: Session) -> None:
     """``config.json`` and the workdir's mark, once every check of the run has passed."""
     if hosts.is_primary():
         _write_atomic(s.workdir / "config.json", json.dumps(to_dict(s.cfg), indent=2))
-        if not (s.workdir / MARK).exists():
-            (s.workdir / MARK).write_text("a train.run workdir: rerun the same command to resume\n")
+        if not (s.workdir / MARK).exists():  # a folder taken with --force
+            (s.workdir / MARK).write_text(MARK_TEXT)
     hosts.barrier(f"config {s.workdir}")
 
 
@@ -314,6 +314,7 @@ def export(s: Session) -> Path:
 OUTPUTS = ("config.json", "checkpoints", "synthetic", "metrics.jsonl", "tb", "init_eval.json", "init_examples.npz",
            "predictions.png", "export", "summary.json")
 MARK = ".ssd-jax-train-run"
+MARK_TEXT = "a train.run workdir: rerun the same command to resume\n"
 
 
 class WorkdirError(ValueError):
@@ -336,8 +337,8 @@ def _legacy_run(workdir: Path, entries: list[str]) -> bool:
 def claim_workdir(workdir: Path, force: bool = False) -> bool:
     """Check that ``workdir`` may be this run's: new or empty, marked by train.run, a train.run
     workdir from before the mark, or ``force``. Otherwise it holds files another tool or the user
-    wrote and :class:`WorkdirError` says so. Writes nothing (the mark comes with
-    :func:`record_config`). Returns whether the folder was new or empty."""
+    wrote and :class:`WorkdirError` says so. Writes nothing (:func:`run` marks a new or empty one,
+    :func:`record_config` one taken with ``force``). Returns whether the folder was new or empty."""
     if workdir.exists() and not workdir.is_dir():
         raise WorkdirError(f"--workdir {workdir} is a file, not a folder")
     try:
@@ -372,11 +373,14 @@ def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False, force: bool =
     from ssd_jax.runtime import locks
 
     workdir = workdir.resolve()
-    claim_workdir(workdir, force)
     lock = locks.exclusive(workdir, "train.run") if hosts.is_primary() else contextlib.nullcontext()
-    with lock:
+    with lock:  # first: a run still setting up has not marked its workdir yet
         existed = workdir.exists()
-        fresh = claim_workdir(workdir, force)  # again under the lock: another run may have started meanwhile
+        fresh = claim_workdir(workdir, force)
+        if fresh and hosts.is_primary():  # new or empty: this run's from now on (a kill in setup leaves it resumable)
+            workdir.mkdir(parents=True, exist_ok=True)
+            (workdir / MARK).write_text(MARK_TEXT)
+        hosts.barrier(f"claim {workdir}")
         try:
             s = setup(cfg, workdir)
             start = restore(s)
