@@ -184,7 +184,8 @@ def _restore_as(path: Path, shapes: Mapping) -> dict | None:
             restored = ckpt.restore(path, args=ocp.args.Composite(params=ocp.args.StandardRestore(target)))
     except Exception:  # a damaged file, another tree or other shapes
         return None
-    return jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), dict(restored["params"]))
+    # Copies: a CPU array's numpy view is read-only, and callers may edit or hand the arrays on (torch).
+    return jax.tree_util.tree_map(lambda a: np.array(a, np.float32), dict(restored["params"]))
 
 
 def _check_stored_sizes(path: Path, shapes: Mapping) -> None:

@@ -256,7 +256,7 @@ def test_a_checkpoint_array_claiming_more_than_its_model_is_not_read(src, tmp_pa
         c.save((tmp_path / "zarr").resolve(), args=ocp.args.Composite(params=ocp.args.StandardSave(r["params"]),
                                                                       meta=ocp.args.JsonSave(r["meta"])))
     params, _ = load_checkpoint(tmp_path / "zarr")  # this layout loads as it is
-    assert params["text_embedding"].shape == (77, 32)
+    assert params["text_embedding"].shape == (77, 32) and params["text_embedding"].flags.writeable
     zarray = tmp_path / "zarr" / "params" / "text_embedding" / ".zarray"
     meta = json.loads(zarray.read_text())
     zarray.write_text(json.dumps({**meta, "shape": [7_700_000, 32], "chunks": [7_700_000, 32]}))  # 0.9 GiB claimed
