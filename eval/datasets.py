@@ -195,7 +195,7 @@ def _scannet_frames(src: Path, split: Path | None) -> list[tuple[str, str]]:
         if not parts:
             continue
         first = Path(parts[0])  # "sceneXXXX_XX/frame" or "sceneXXXX_XX/color/frame.jpg ..."
-        if inside(split.parent, parts[0]) is None or first.parts[0] in ("..", "."):
+        if inside(src, parts[0]) is None or first.parts[0] in ("..", "."):
             raise RawDataError(f"{split}: entry {parts[0]!r} is not a 'scene/frame' name (a path out of the scans "
                                "folder is refused)")
         frames.append((first.parts[0], first.stem))

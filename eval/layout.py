@@ -56,7 +56,6 @@ def _atomic(path: Path, write) -> None:
 
 
 PARTIAL_MARK = ".ssd-jax-prepare-partial"  # an eval.prepare in progress (meta.json marks a finished one)
-LAYOUT_ENTRIES = ("rgb", "sparse", "gt", "intrinsics", "meta.json", PARTIAL_MARK)
 
 
 def check_new_layout(root: Path) -> None:
