@@ -297,12 +297,16 @@ def test_a_second_ctrl_c_stops_training_at_once(tmp_path):
         time.sleep(0.05)
     assert proc.poll() is None, proc.communicate()[0]
     proc.send_signal(signal.SIGINT)
-    time.sleep(0.3)
+    seen = []
+    for line in proc.stdout:  # the first Ctrl-C's handler has run once it says so
+        seen.append(line)
+        if "Ctrl-C again stops at once" in line:
+            break
+    assert "Ctrl-C again stops at once" in "".join(seen), "".join(seen)
     t0 = time.perf_counter()
     proc.send_signal(signal.SIGINT)
-    out = proc.communicate(timeout=60)[0]
+    out = "".join(seen) + proc.communicate(timeout=60)[0]
     assert proc.returncode == -signal.SIGINT and time.perf_counter() - t0 < 5, out
-    assert "Ctrl-C again stops at once" in out
     from ssd_jax.runtime.locks import exclusive
 
     with exclusive(workdir, "test"):  # the killed run left no lock behind
