@@ -24,8 +24,8 @@ def test_verify_rejects_a_non_model_folder(tmp_path):
 
 
 CLIS = ["ssd_jax.infer", "convert.__main__", "convert.verify", "convert.verify_variants", "convert.make_random",
-        "train.run", "train.ablation", "train.data.check", "eval.prepare", "eval.run", "eval.report", "eval.timing",
-        "eval.timing_variants"]
+        "train.run", "train.ablation", "train.data.check", "eval.prepare", "eval.run", "eval.report", "speed.timing",
+        "speed.variants"]
 
 
 @pytest.mark.parametrize("name", CLIS)

@@ -1,6 +1,6 @@
-"""eval.host: the record of the host a benchmark ran on, and its one-line description."""
+"""speed.host: the record of the host a benchmark ran on, and its one-line description."""
 
-from eval.host import cpu_record, describe
+from speed.host import cpu_record, describe
 
 
 def test_host_record_reads_cpuinfo_and_caches(tmp_path):

@@ -140,9 +140,9 @@ def test_differentiating_processes_keep_xla_defaults():
     ("ssd_jax.infer", ["--method", "ssd"], True),
     ("ssd_jax.infer", ["--method", "marigold-dc"], False),
     ("eval.run", ["--method", "marigold-dc"], False),
-    ("eval.timing", ["--methods", "ssd"], True),
-    ("eval.timing", ["--methods", "ssd,marigold-dc"], False),
-    ("eval.timing", ["--train"], False),
+    ("speed.timing", ["--methods", "ssd"], True),
+    ("speed.timing", ["--methods", "ssd,marigold-dc"], False),
+    ("speed.timing", ["--train"], False),
 ])
 def test_entry_points_set_the_ynn_flags_unless_they_differentiate(tmp_path, module, args, flags):
     """Each entry point decides from its own command line, before JAX starts (here it then fails
@@ -150,7 +150,7 @@ def test_entry_points_set_the_ynn_flags_unless_they_differentiate(tmp_path, modu
     missing = str(tmp_path / "missing")
     rest = {"ssd_jax.infer": ["--checkpoint", missing, "--image", missing, "--sparse", missing, "--out", missing],
             "eval.run": ["--data", missing, "--out", missing],
-            "eval.timing": ["--sizes", "bogus"]}[module]
+            "speed.timing": ["--sizes", "bogus"]}[module]
     environ = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_cpu_flags.OPT_OUT)}
     environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **{host_malloc.OPT_OUT: "1"})
     run = subprocess.run([sys.executable, "-m", module, *args, *rest], env=environ, capture_output=True, text=True,

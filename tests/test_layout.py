@@ -59,12 +59,27 @@ def test_inside_ssd_jax_arrows_point_down():
                          if (p.suffix == ".py" and p.stem != "__init__") or (p.is_dir() and (p / "__init__.py").exists())}
 
 
-def test_train_and_eval_never_import_each_other():
+# The top-level packages and the only ones each may import (ssd_jax's own rule is above). The torch
+# references live in convert: the speed harness times against them, the accuracy benchmarks never do.
+MAY_IMPORT = {
+    "ssd_jax": set(),
+    "convert": {"ssd_jax"},
+    "train": {"ssd_jax"},
+    "eval": {"ssd_jax"},
+    "speed": {"ssd_jax", "convert"},
+}
+
+
+def test_each_top_level_package_imports_only_the_ones_below_it():
     bad = []
-    for a, b in (("train", "eval"), ("eval", "train")):
-        for path in sorted((ROOT / a).rglob("*.py")):
-            bad += [f"{path.relative_to(ROOT)} imports {m}" for m in imports(path) if m.split(".")[0] == b]
+    for package, allowed in MAY_IMPORT.items():
+        others = set(MAY_IMPORT) - allowed - {package}
+        for path in sorted((ROOT / package).rglob("*.py")):
+            bad += [f"{path.relative_to(ROOT)} imports {m}" for m in sorted(imports(path))
+                    if m.split(".")[0] in others | {"tests"}]
     assert not bad, bad
+    packages = {p.name for p in ROOT.iterdir() if (p / "__init__.py").exists() and p.name != "tests"}
+    assert packages == set(MAY_IMPORT), packages
 
 
 def test_the_inference_api_loads_without_torch():

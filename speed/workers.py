@@ -1,4 +1,4 @@
-"""The frameworks of ``eval.timing``, each in its own spawned worker process.
+"""The frameworks of ``speed.timing``, each in its own spawned worker process.
 
 The benchmark interleaves calls (JAX, torch, torch channels_last, JAX, ...) one at a time, so the
 worker that is not called sits idle in a pipe read. A process each keeps the frameworks' thread
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from flax import traverse_util
 
-from . import timing_runners as tr
+from . import runners as tr
 
 
 class WorkerError(RuntimeError):
@@ -224,7 +224,7 @@ class Worker:
         ctx = multiprocessing.get_context("spawn")
         self.name = name
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=serve, args=(child,), name=f"eval.timing {name}", daemon=True)
+        self._proc = ctx.Process(target=serve, args=(child,), name=f"speed.timing {name}", daemon=True)
         with _environment(env or {}):
             self._proc.start()
         child.close()

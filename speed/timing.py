@@ -1,16 +1,16 @@
 """Runtime benchmark: the JAX pipeline against the torch reference, interleaved in one run.
 
-    python -m eval.timing                                   # CPU defaults: 256x256 and 640x480, fp32
-    python -m eval.timing --sizes 640x480,1216x352,768x480 --dtypes float32,bfloat16 --batch-sizes 1,2,4
-    python -m eval.timing --train [--train-size 256x256] [--train-unet full|half] [--remat] [--train-alone]
-    python -m eval.timing --second-process                  # compile time, cold vs persistent cache
-    python -m eval.timing --methods ssd,marigold-dc [--dc-steps K]   # the paper's runtime table (Table 3)
+    python -m speed.timing                                   # CPU defaults: 256x256 and 640x480, fp32
+    python -m speed.timing --sizes 640x480,1216x352,768x480 --dtypes float32,bfloat16 --batch-sizes 1,2,4
+    python -m speed.timing --train [--train-size 256x256] [--train-unet full|half] [--remat] [--train-alone]
+    python -m speed.timing --second-process                  # compile time, cold vs persistent cache
+    python -m speed.timing --methods ssd,marigold-dc [--dc-steps K]   # the paper's runtime table (Table 3)
 
 Both sides hold the same random weights of the full SD2 VAE + Marigold UNet + D_C (no download).
 A measured call is the whole single step on one batch at the processing resolution: E, the UNet,
 D_C, the channel mean and the least-squares fit (JAX: one jitted function; torch:
 ``convert.torch_pipeline.TorchSSD`` under ``inference_mode``, NCHW and channels_last). JAX and
-torch each run in their own worker process (``eval.timing_workers``; ``--one-process`` to share
+torch each run in their own worker process (``speed.workers``; ``--one-process`` to share
 one), called in turn (JAX, torch, torch-CL, JAX, ...) after warm-up so that machine drift cancels;
 the table gives the median, the mean (the paper's Table 3 reports means) and the spread (min-max)
 per setting and the JAX/torch ratio of medians against
@@ -24,7 +24,7 @@ torch in turns, for models whose two optimizer states do not fit in memory side 
 torch: ``convert.torch_marigold.TorchMarigoldDC``) on the same weights, one image, one member,
 interleaved with SSD, and prints the runtime table: seconds per image of each, Marigold-DC at 50
 steps (projected from ``--dc-steps`` where fewer are timed, marked), DC/SSD, and JAX/torch per
-guided step. Every table is printed with the host it ran on (``eval.host``: CPU model, cores, the
+guided step. Every table is printed with the host it ran on (``speed.host``: CPU model, cores, the
 ISA flags that decide the fast kernels, caches, XLA's and torch's measured matmul peaks), which
 the JSON's ``machine`` records too. Results go to stdout and ``--json``. On CPU the run
 re-executes itself once with the kept-heap malloc settings (``ssd_jax.runtime.host_malloc``) and,
@@ -48,8 +48,8 @@ from pathlib import Path
 from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
 from ssd_jax.sizes import parse_size
 
-from . import host, timing_workers
-from .timing_runners import model_configs
+from . import host, workers
+from .runners import model_configs
 
 METHODS = ("ssd", "marigold-dc")
 DC_FULL_STEPS = 50  # Marigold-DC's default, as the paper timed it
@@ -115,7 +115,7 @@ def second_process(h: int, w: int, unet: str, conv: str, worker_env: dict) -> di
         env = dict(os.environ, **worker_env, SSD_JAX_COMPILE_CACHE=cache)
         for _ in range(2):
             t0 = time.perf_counter()
-            r = subprocess.run([sys.executable, "-m", "eval.timing", "--compile-probe", f"{w}x{h}", "--unet", unet,
+            r = subprocess.run([sys.executable, "-m", "speed.timing", "--compile-probe", f"{w}x{h}", "--unet", unet,
                                 "--conv", conv],
                                env=env, capture_output=True, text=True, check=False)
             if r.returncode:
@@ -142,7 +142,7 @@ def _gb(x):
 
 
 def print_table(rows: list[dict], title: str, host_line: str) -> None:
-    """A table of timed runners under ``title`` and the host line (``eval.host.describe``)."""
+    """A table of timed runners under ``title`` and the host line (``speed.host.describe``)."""
     print(f"\n{title}\n{host_line}")
     head = ("setting", "runner", "median ms", "mean ms", "min-max ms", "img/s", "peak GiB", "TFLOP/img", "TFLOP/s",
             "JAX/torch")
@@ -245,10 +245,10 @@ def open_workers(one_process: bool, env: dict):
     """(JAX worker, torch worker): two spawned processes with ``env`` added to both environments,
     or one ``LocalWorker`` for both."""
     if one_process:
-        local = timing_workers.LocalWorker()
+        local = workers.LocalWorker()
         return local, local
     jax_env, torch_env = worker_envs(env)
-    return timing_workers.Worker("jax", jax_env), timing_workers.Worker("torch", torch_env)
+    return workers.Worker("jax", jax_env), workers.Worker("torch", torch_env)
 
 
 def train_in_turns(args, env: dict, env_keys: list, unet: str, dtype: str, size: tuple[int, int], layout: str | None,
@@ -262,17 +262,17 @@ def train_in_turns(args, env: dict, env_keys: list, unet: str, dtype: str, size:
     compile info + the cached compile times)``."""
     h, w = size
     jax_env, torch_env = worker_envs(env)
-    runners: dict[str, timing_workers.RemoteRunner] = {}
+    runners: dict[str, workers.RemoteRunner] = {}
     info: dict = {}
     with tempfile.TemporaryDirectory(prefix="ssd-jax-timing-") as folder:
-        builder = timing_workers.Worker("torch", torch_env)
+        builder = workers.Worker("torch", torch_env)
         try:
             config = builder.request("build_torch", unet, 0, folder, False)
         finally:
             builder.close()
         for _ in range(repeats):
             for framework in ("jax", "torch") if layout else ("jax",):
-                worker = timing_workers.Worker(framework, jax_env if framework == "jax" else torch_env)
+                worker = workers.Worker(framework, jax_env if framework == "jax" else torch_env)
                 try:
                     if framework == "jax":
                         worker.request("configure_jax", args.conv, env_keys)
@@ -286,7 +286,7 @@ def train_in_turns(args, env: dict, env_keys: list, unet: str, dtype: str, size:
                         worker.request("configure_torch", torch_threads, env_keys)
                         worker.request("torch_reference", unet, 0, cuda)
                         name, _ = worker.request("torch_train", dtype, args.remat, args.train_batch, h, w, layout)
-                    runner = runners.setdefault(framework, timing_workers.RemoteRunner(name, None))
+                    runner = runners.setdefault(framework, workers.RemoteRunner(name, None))
                     runner.worker = worker
                     for call in range(args.warmup + 1):
                         runner.once(cpu, record=call == args.warmup)
@@ -311,7 +311,7 @@ def load_models(jax_worker, torch_worker, unet: str, cuda: bool, builder_env: di
     its environment) builds them and exits before JAX loads them, so that no process holds the
     torch model while JAX runs (at 640x480 both do not fit in 24 GB); with one process for both
     (``--one-process``), ``keep_torch=False`` drops the torch model after the load instead."""
-    builder = torch_worker or timing_workers.Worker("torch", builder_env)
+    builder = torch_worker or workers.Worker("torch", builder_env)
     with tempfile.TemporaryDirectory(prefix="ssd-jax-timing-") as folder:
         target = None if jax_worker is builder else folder
         try:
@@ -324,13 +324,13 @@ def load_models(jax_worker, torch_worker, unet: str, cuda: bool, builder_env: di
         jax_worker.request("drop_torch_reference")
 
 
-def remote(worker, built: tuple[str, dict | None]) -> tuple[timing_workers.RemoteRunner, dict | None]:
+def remote(worker, built: tuple[str, dict | None]) -> tuple[workers.RemoteRunner, dict | None]:
     name, info = built
-    return timing_workers.RemoteRunner(name, None, worker=worker), info
+    return workers.RemoteRunner(name, None, worker=worker), info
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m eval.timing", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m speed.timing", description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", help="WxH list (default: 256x256,640x480 on CPU; 640x480,1216x352,768x480,256x256 on GPU)")
     ap.add_argument("--dtypes", help="float32,bfloat16 (default: float32 on CPU, both on GPU)")
     ap.add_argument("--batch-sizes", default="1", help="e.g. 1,2,4: images/s at each batch size (default: %(default)s)")

@@ -1,7 +1,7 @@
 """Where Marigold-DC's guided step spends its time: its parts in JAX and in torch, one process.
 
-    python -m eval.timing_dc_parts                     # full SD2 VAE + Marigold UNet, 256x192, fp32
-    python -m eval.timing_dc_parts --size 640x480 --repeats 2
+    python -m speed.dc_parts                     # full SD2 VAE + Marigold UNet, 256x192, fp32
+    python -m speed.dc_parts --size 640x480 --repeats 2
 
 On the same random weights (``convert.reference_pair``; D is D_C's D on both sides), each part of
 the step is timed alone, the median of ``--repeats`` calls after one untimed call: the UNet forward,
@@ -9,10 +9,10 @@ the UNet forward + backward to its input latent (what the guidance differentiate
 D forward + backward to its latent (JAX with D's activations kept, as ``predict_dc`` runs where
 they fit, and rematerialised block by block, as where they do not), torch in NCHW and
 channels_last. Parts run one after another, not interleaved: this says where the time goes;
-``eval.timing --methods ssd,marigold-dc`` gives the ratio of the whole step. On CPU the run
+``speed.timing --methods ssd,marigold-dc`` gives the ratio of the whole step. On CPU the run
 re-executes itself with the kept heap and XLA's default fusions, as Marigold-DC runs
 (``ssd_jax.runtime.xla_cpu_flags``: a backward runs faster with them). The host
-(``eval.host``) is printed first and written to the JSON.
+(``speed.host``) is printed first and written to the JSON.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def time_parts(unet: str, size: tuple[int, int], repeats: int) -> dict[str, floa
     from ssd_jax import marigold
     from ssd_jax.model import SSDModel
 
-    from .timing_runners import dc_scheduler, model_configs
+    from .runners import dc_scheduler, model_configs
 
     ref, params, config = reference_pair(*model_configs(unet), 0)
     config = dataclasses.replace(config, scheduler=dc_scheduler())
@@ -113,7 +113,7 @@ def time_parts(unet: str, size: tuple[int, int], repeats: int) -> dict[str, floa
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m eval.timing_dc_parts", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m speed.dc_parts", description=__doc__.split("\n")[0])
     ap.add_argument("--unet", choices=["full", "half", "tiny"], default="full",
                     help="the model configs (tiny: a smoke run; default: %(default)s)")
     ap.add_argument("--size", default="256x192", help="image WxH, multiples of 8 (default: %(default)s)")

@@ -1,5 +1,5 @@
-"""What ``eval.timing`` times: one runner per framework and setting, built inside the process that
-runs it (see ``eval.timing_workers``).
+"""What ``speed.timing`` times: one runner per framework and setting, built inside the process that
+runs it (see ``speed.workers``).
 
 A runner's ``once()`` runs one call to completion and records its wall time and memory: the device
 allocator's peak on GPU, the resident-set growth during the call on CPU. Torch is imported inside

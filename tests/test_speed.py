@@ -1,14 +1,14 @@
-"""eval.timing runs end to end (tiny configs: a smoke run of the harness, not a benchmark)."""
+"""speed.timing runs end to end (tiny configs: a smoke run of the harness, not a benchmark)."""
 
 import json
 
 import numpy as np
 import pytest
 
-from eval import timing_workers
-from eval.host import cpu_record
-from eval.timing import main
-from eval.timing_workers import Worker, WorkerError, _load_leaves, _save_leaves
+from speed import workers
+from speed.host import cpu_record
+from speed.timing import main
+from speed.workers import Worker, WorkerError, _load_leaves, _save_leaves
 
 pytestmark = pytest.mark.cli
 
@@ -90,7 +90,7 @@ def test_no_torch_leaves_no_torch_process_holding_the_weights(tmp_path, monkeypa
                 checked.append([w._proc.is_alive() for w in started if w.name == "torch"])
             return super().request(command, *args)
 
-    monkeypatch.setattr(timing_workers, "Worker", Tracked)
+    monkeypatch.setattr(workers, "Worker", Tracked)
     out = tmp_path / "timing.json"
     assert main(["--unet", "tiny", "--sizes", "32x32", "--warmup", "0", "--repeats", "1", "--no-torch",
                  "--json", str(out)]) == 0
@@ -175,7 +175,7 @@ def test_torch_reference_alone_has_the_weights_of_the_pair():
 
 
 def test_dc_parts_are_each_timed(tmp_path):
-    from eval.timing_dc_parts import main as parts_main
+    from speed.dc_parts import main as parts_main
 
     out = tmp_path / "parts.json"
     assert parts_main(["--unet", "tiny", "--size", "32x24", "--repeats", "1", "--json", str(out)]) == 0

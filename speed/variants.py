@@ -1,7 +1,7 @@
 """The train step of each fusion variant (``ssd_jax.variants``) against late fusion's, JAX, one process.
 
-    python -m eval.timing_variants                          # SD2 VAE + half-width Marigold UNet, 128x128, fp32
-    python -m eval.timing_variants --unet full --size 128x128 --repeats 3
+    python -m speed.variants                          # SD2 VAE + half-width Marigold UNet, 128x128, fp32
+    python -m speed.variants --unet full --size 128x128 --repeats 3
 
 One optimizer step of the paper's recipe per variant (AdamW over its trained groups, the fused
 clip, accumulation 1, batch 1) on random weights of the same architecture. The full UNet's
@@ -36,7 +36,7 @@ def late_fusion_params(unet: str, seed: int = 0):
     from ssd_jax.models.conditional_decoder import conditional_decoder_from_vae
     from ssd_jax.params import TEXT_TOKENS, inference_params
 
-    from .timing_runners import model_configs
+    from .runners import model_configs
 
     vae_raw, unet_raw = model_configs(unet)
     vae_cfg, unet_cfg = config_from_dict(vae_raw), config_from_dict(unet_raw)
@@ -50,7 +50,7 @@ def time_variants(unet: str, size: tuple[int, int], repeats: int, warmup: int, n
 
     from ssd_jax.variants import INTERPOLATED, LATE_FUSION, from_late_fusion
 
-    from .timing_runners import jax_train, train_batch
+    from .runners import jax_train, train_batch
 
     base, config0 = late_fusion_params(unet)
     rows = []
@@ -77,7 +77,7 @@ def time_variants(unet: str, size: tuple[int, int], repeats: int, warmup: int, n
 def build_parser() -> argparse.ArgumentParser:
     from ssd_jax.configs import VARIANTS
 
-    p = argparse.ArgumentParser(prog="python -m eval.timing_variants", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m speed.variants", description=__doc__.split("\n\n")[0])
     p.add_argument("--unet", choices=("full", "half", "tiny"), default="half",
                    help="UNet width with the SD2 VAE; tiny: the test configs, a smoke run (default: %(default)s)")
     p.add_argument("--size", default="128x128", help="image size WxH (default: %(default)s)")
