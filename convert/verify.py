@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ssd_jax.sizes import format_size, parse_size
+from ssd_jax.sizes import format_size, size_arg
 
 
 def _rel(a, b) -> float:
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--src", type=Path, help="diffusers model or pipeline folder")
     src.add_argument("--make-random", type=Path, metavar="DIR", help="write random-weight SD2 VAE + Marigold UNet here first")
     p.add_argument("--tiny", action="store_true", help="with --make-random: tiny configs instead of the full ones")
-    p.add_argument("--size", default="96x64", help="image size WxH, multiples of 8 (default: %(default)s)")
+    p.add_argument("--size", type=size_arg(8), default="96x64", help="image size WxH, multiples of 8 (default: %(default)s)")
     p.add_argument("--tol", type=float, default=1e-4, help="max |jax - torch| / max |torch| allowed (default: %(default)s)")
     return p
 
@@ -119,10 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
-    try:
-        size = parse_size(args.size, multiple=8)
-    except ValueError as e:
-        p.error(f"--size: {e}")
+    size = args.size
     jax.config.update("jax_default_matmul_precision", "highest")
     folder = args.src
     if args.make_random:

@@ -30,8 +30,9 @@ import torch
 
 from ssd_jax import marigold
 from ssd_jax.configs import SchedulerConfig
+from ssd_jax.methods.marigold_dc import MarigoldDC
 from ssd_jax.model import SSDModel
-from ssd_jax.sizes import parse_size
+from ssd_jax.sizes import size_arg
 
 from . import reference_configs as rc
 from .reference_pair import reference_pair
@@ -67,7 +68,7 @@ def verify_dc(configs: str = "full", size: tuple[int, int] = (64, 64), steps: in
     torch_s = time.perf_counter() - t0
 
     params = jax.device_put(params)
-    schedule = marigold.schedule_for(model, steps, "marigold-dc")
+    schedule = marigold.schedule_for(model, steps, MarigoldDC.timestep_spacing)
     t0 = time.perf_counter()
     problem, state = jax.jit(lambda p, r, n, s, v: marigold.dc_start(model, p, r, n, s, v))(
         params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))
@@ -97,17 +98,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m convert.verify_marigold", description=__doc__.split("\n")[0])
     ap.add_argument("--configs", choices=["full", "tiny"], default="full",
                     help="full: the SD2 VAE + Marigold UNet; tiny: the test configs (default: %(default)s)")
-    ap.add_argument("--size", default="64x64", help="image WxH, multiples of 8 (default: %(default)s)")
+    ap.add_argument("--size", type=size_arg(8), default="64x64", help="image WxH, multiples of 8 (default: %(default)s)")
     ap.add_argument("--steps", type=int, default=3, help="guided DDIM steps (default: %(default)s)")
     ap.add_argument("--tol-step", type=float, default=1e-5, help="bound after one step (default: %(default)s)")
     ap.add_argument("--tol-run", type=float, default=1e-4, help="bound after the last step and on the depth "
                     "(default: %(default)s)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args(argv)
-    try:
-        size = parse_size(args.size, multiple=8)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+    size = args.size
     if args.steps < 1:
         raise SystemExit("error: --steps must be >= 1")
     res = verify_dc(args.configs, size, args.steps)

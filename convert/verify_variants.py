@@ -28,7 +28,7 @@ from ssd_jax.configs import SSDConfig, config_from_dict
 from ssd_jax.depth.interpolation import interpolate_batch
 from ssd_jax.model import SSDModel
 from ssd_jax.models.build import param_shapes
-from ssd_jax.sizes import format_size, parse_size
+from ssd_jax.sizes import format_size, size_arg
 from ssd_jax.variants import EARLY_FUSION, INTERPOLATED, early_params, encoder_of, parse_variants
 
 from . import reference_configs as rc
@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m convert.verify_variants", description=__doc__.split("\n\n")[0])
     p.add_argument("--configs", choices=("full", "tiny"), default="full",
                    help="full: SD2 VAE + Marigold UNet; tiny: the test configs (default: %(default)s)")
-    p.add_argument("--size", default="96x64", help="image size WxH, multiples of 8 (default: %(default)s)")
+    p.add_argument("--size", type=size_arg(8), default="96x64", help="image size WxH, multiples of 8 (default: %(default)s)")
     p.add_argument("--variants", default=",".join(EARLY_FUSION), help="comma-separated (default: %(default)s)")
     p.add_argument("--tol-module", type=float, default=1e-5, help="max relative error per module (default: %(default)s)")
     p.add_argument("--tol-run", type=float, default=1e-4, help="max relative error of the depth (default: %(default)s)")
@@ -117,10 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
-    try:
-        size = parse_size(args.size, multiple=8)
-    except ValueError as e:
-        p.error(f"--size: {e}")
+    size = args.size
     try:
         names = parse_variants(args.variants, EARLY_FUSION)
     except ValueError as e:

@@ -24,7 +24,7 @@ from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.locks import LockedError, exclusive
 from ssd_jax.runtime.paths import check_apart
-from ssd_jax.sizes import parse_size
+from ssd_jax.sizes import format_size, size_arg
 
 from . import datasets
 from .layout import LayoutError, LayoutWriter, check_new_layout
@@ -37,12 +37,9 @@ EXPECTED_COUNT = {"nyu": 654, "scannet": 745, "ibims": 100, "void150": 800, "voi
 
 def samples(name: str, src: Path | None, args):
     if name == "synthetic":
-        try:
-            h, w = parse_size(args.size)
-        except ValueError as e:
-            raise SystemExit(f"error: --size: {e}") from None
+        h, w = args.size
         if max(h, w) > 4096:
-            raise SystemExit(f"error: --size {args.size}: the synthetic scenes are at most 4096 pixels on a side")
+            raise SystemExit(f"error: --size {format_size(args.size)}: the synthetic scenes are at most 4096 pixels on a side")
         return datasets.synthetic(args.count, (h, w), args.num_points or 500)
     if src is None:
         raise SystemExit(f"error: --src is required for --dataset {name}")
@@ -88,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--split", type=Path, help="ScanNet: the frame list (lines 'sceneXXXX_XX/frame')")
     ap.add_argument("--num-points", type=int, help="points sampled from GT (ScanNet 500, iBims-1 1000, synthetic 500)")
     ap.add_argument("--count", type=int, default=16, help="synthetic: number of scenes (default: %(default)s)")
-    ap.add_argument("--size", default="320x240", help="synthetic: image size WxH (default: %(default)s)")
+    ap.add_argument("--size", type=size_arg(), default="320x240", help="synthetic: image size WxH (default: %(default)s)")
     ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs")
     return ap
 

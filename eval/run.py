@@ -27,7 +27,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from ssd_jax.runtime import cpu_process, xla_cpu_flags
+from ssd_jax import methods
+from ssd_jax.runtime import cpu_process
 from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.locks import LockedError, exclusive
@@ -53,17 +54,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m eval.run", description=__doc__.split("\n")[0])
     ap.add_argument("--data", required=True, type=Path, help="a folder written by python -m eval.prepare")
     ap.add_argument("--checkpoint", type=Path, help="an inference checkpoint (every method but interpolation)")
-    ap.add_argument("--method", choices=["ssd", "e2e-ls", "marigold-ls", "marigold-optim", "marigold-dc", "interpolation"],
-                    default="ssd",
-                    help="ssd: Marigold-SSD; e2e-ls: Marigold-E2E + least squares (the plain VAE decoder of a "
-                         "freshly converted checkpoint); marigold-ls: Marigold + least squares (multi-step DDIM, a "
-                         "converted Marigold checkpoint); marigold-optim: Marigold + L1 + L2 optimisation of scale and "
-                         "shift (the same); marigold-dc: Marigold-DC (the same checkpoint); "
-                         "interpolation: barycentric, no checkpoint (default: %(default)s)")
-    ap.add_argument("--steps", type=int, default=50, help="marigold-*: DDIM steps (default: %(default)s)")
+    ap.add_argument("--method", choices=[*methods.names(), "interpolation"], default="ssd",
+                    help="; ".join(f"{name}: {methods.get(name).summary}" for name in methods.names())
+                         + "; interpolation: barycentric, no checkpoint (default: %(default)s; e2e-ls needs a freshly "
+                           "converted Marigold-E2E checkpoint, the marigold-* methods a converted Marigold one)")
+    ap.add_argument("--steps", type=int, default=methods.base.DEFAULT_STEPS, help="marigold-*: DDIM steps (default: %(default)s)")
     ap.add_argument("--ensemble", type=int, default=1,
                     help="marigold-*: ensemble members (default: %(default)s; the paper's Marigold + LS/optim rows: 10)")
-    ap.add_argument("--ensembling", choices=["marigold", "points"],
+    ap.add_argument("--ensembling", choices=methods.ENSEMBLINGS,
                     help="marigold-ls/-optim: members aligned to each other, then one fit (marigold, the default) or "
                          "each fitted to the points, then their median (points, marigold-dc's own)")
     ap.add_argument("--seed", type=int, default=2024, help="marigold-*: the seed of the members' x_T (default: %(default)s)")
@@ -111,5 +109,5 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     method = build_parser().parse_known_args()[0].method
-    cpu_process.reexec_with_cpu_settings(xla_flags=not xla_cpu_flags.differentiates([method]))
+    cpu_process.reexec_with_cpu_settings(differentiates=methods.differentiates(method))
     sys.exit(main())

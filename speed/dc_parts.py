@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax.runtime import cpu_process
-from ssd_jax.sizes import parse_size
+from ssd_jax.sizes import format_size, size_arg
 
 from . import host
 
@@ -116,25 +116,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m speed.dc_parts", description=__doc__.split("\n")[0])
     ap.add_argument("--unet", choices=["full", "half", "tiny"], default="full",
                     help="the model configs (tiny: a smoke run; default: %(default)s)")
-    ap.add_argument("--size", default="256x192", help="image WxH, multiples of 8 (default: %(default)s)")
+    ap.add_argument("--size", type=size_arg(8), default="256x192", help="image WxH, multiples of 8 (default: %(default)s)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per part (default: %(default)s)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args(argv)
-    try:
-        size = parse_size(args.size, multiple=8)
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
+    size = args.size
     if args.repeats < 1:
         raise SystemExit("error: --repeats must be >= 1")
     record = host.cpu_record()
     print(host.describe(record), flush=True)
     parts = time_parts(args.unet, size, args.repeats)
     if args.json:
-        args.json.write_text(json.dumps({"size": args.size, "unet": args.unet, "median_s": parts, "host": record},
+        args.json.write_text(json.dumps({"size": format_size(size), "unet": args.unet, "median_s": parts, "host": record},
                                         indent=2))
     return 0
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(xla_flags=False)  # differentiates, as Marigold-DC: XLA's defaults
+    cpu_process.reexec_with_cpu_settings(differentiates=True)  # as Marigold-DC: XLA's defaults
     sys.exit(main())

@@ -297,11 +297,12 @@ def jax_marigold_dc(params, config, dtype: str, h: int, w: int, steps: int) -> t
     import jax.numpy as jnp
 
     from ssd_jax import marigold
+    from ssd_jax.methods.marigold_dc import MarigoldDC
     from ssd_jax.model import SSDModel
     from ssd_jax.runtime.memory import shortfall
 
     model = SSDModel(dataclasses.replace(config, scheduler=dc_scheduler()), dtype)
-    schedule = marigold.schedule_for(model, steps, "marigold-dc")
+    schedule = marigold.schedule_for(model, steps, MarigoldDC.timestep_spacing)
     rgb, sparse, valid, noise = (jnp.asarray(x) for x in dc_inputs(h, w, marigold.latent_size(model, (h, w))))
     for remat in (False, True):
         fn = jax.jit(lambda p, r, n, s, v, remat=remat: marigold.predict_dc(model, p, r, n, s, v, schedule, remat=remat))

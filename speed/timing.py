@@ -45,22 +45,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from ssd_jax import methods
 from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
-from ssd_jax.sizes import parse_size
+from ssd_jax.sizes import size_arg, sizes_arg
 
 from . import host, workers
 from .runners import model_configs
 
 METHODS = ("ssd", "marigold-dc")
 DC_FULL_STEPS = 50  # Marigold-DC's default, as the paper timed it
-
-
-def _sizes(text: str) -> list[tuple[int, int]]:
-    """'640x480,256x256' (WxH) -> [(H, W), ...]; multiples of 8 (the processing grid)."""
-    try:
-        return [parse_size(item, multiple=8) for item in text.split(",")]
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
 
 
 def _methods(text: str) -> list[str]:
@@ -331,7 +324,8 @@ def remote(worker, built: tuple[str, dict | None]) -> tuple[workers.RemoteRunner
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m speed.timing", description=__doc__.split("\n")[0])
-    ap.add_argument("--sizes", help="WxH list (default: 256x256,640x480 on CPU; 640x480,1216x352,768x480,256x256 on GPU)")
+    ap.add_argument("--sizes", type=sizes_arg(8),
+                    help="WxH list (default: 256x256,640x480 on CPU; 640x480,1216x352,768x480,256x256 on GPU)")
     ap.add_argument("--dtypes", help="float32,bfloat16 (default: float32 on CPU, both on GPU)")
     ap.add_argument("--batch-sizes", default="1", help="e.g. 1,2,4: images/s at each batch size (default: %(default)s)")
     ap.add_argument("--warmup", type=int, default=2,
@@ -357,7 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "also for --second-process's two processes")
     ap.add_argument("--no-forward", action="store_true", help="skip the forward benchmark")
     ap.add_argument("--train", action="store_true", help="also time one optimizer step")
-    ap.add_argument("--train-size", default="256x256", help="train step: image size WxH (default: %(default)s)")
+    ap.add_argument("--train-size", type=size_arg(8), default="256x256", help="train step: image size WxH (default: %(default)s)")
     ap.add_argument("--train-batch", type=int, default=1, help="train step: batch size (default: %(default)s)")
     ap.add_argument("--train-unet", choices=["full", "half", "tiny"],
                     help="default: half on CPU (two full optimizer states do not fit in 24 GB side by side; "
@@ -368,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(JAX, torch, JAX, ...), so that only one model with its optimizer state is in memory "
                          "(the full architecture on a 24 GB CPU machine: --train-unet full --train-size 128x128)")
     ap.add_argument("--second-process", action="store_true", help="compile time in a fresh process, cold vs cached")
-    ap.add_argument("--compile-probe", metavar="WxH", help=argparse.SUPPRESS)
+    ap.add_argument("--compile-probe", type=size_arg(8), metavar="WxH", help=argparse.SUPPRESS)
     ap.add_argument("--conv", choices=["auto", "direct", "winograd2", "winograd4"], default="auto",
                     help="conv algorithm (ssd_jax.ops.conv_dispatch; auto: Winograd F(4x4,3x3) for large fp32 convs "
                          "on CPU; default: %(default)s)")
@@ -384,7 +378,7 @@ def main(argv=None) -> int:
         from ssd_jax.ops import conv_dispatch
 
         conv_dispatch.set_conv_algorithm(args.conv)
-        (h, w), = _sizes(args.compile_probe)
+        (h, w) = args.compile_probe
         print(json.dumps(compile_probe(h, w, args.unet)))
         return 0
 
@@ -429,7 +423,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
     torch_threads = None if gpu else os.cpu_count() or 1
     machine.update(torch_worker.request("configure_torch", torch_threads, env_keys))
     cuda = gpu and not args.no_torch
-    sizes = _sizes(args.sizes or ("640x480,1216x352,768x480,256x256" if gpu else "256x256,640x480"))
+    sizes = args.sizes or sizes_arg(8)("640x480,1216x352,768x480,256x256" if gpu else "256x256,640x480")
     dtypes = (args.dtypes or ("float32,bfloat16" if gpu else "float32")).split(",")
     batches = [int(b) for b in args.batch_sizes.split(",")]
     repeats = args.repeats or (20 if gpu else 3)
@@ -498,7 +492,7 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
             worker.request("drop_models")
 
     if args.train:
-        (train_h, train_w), = _sizes(args.train_size)
+        (train_h, train_w) = args.train_size
         unet = args.train_unet or ("full" if gpu else "half")
         if args.train_alone:
             for worker in workers:  # what they freed stays in their heap (the kept-heap malloc): they exit
@@ -542,5 +536,6 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 
 if __name__ == "__main__":
     known = build_parser().parse_known_args()[0]
-    cpu_process.reexec_with_cpu_settings(xla_flags=not xla_cpu_flags.differentiates(known.methods.split(","), known.train))
+    differentiates = known.train or any(methods.differentiates(m) for m in known.methods.split(","))
+    cpu_process.reexec_with_cpu_settings(differentiates)
     sys.exit(main())

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax.runtime import cpu_process
-from ssd_jax.sizes import format_size, parse_size
+from ssd_jax.sizes import format_size, size_arg
 
 from . import host
 
@@ -80,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m speed.variants", description=__doc__.split("\n\n")[0])
     p.add_argument("--unet", choices=("full", "half", "tiny"), default="half",
                    help="UNet width with the SD2 VAE; tiny: the test configs, a smoke run (default: %(default)s)")
-    p.add_argument("--size", default="128x128", help="image size WxH (default: %(default)s)")
+    p.add_argument("--size", type=size_arg(8), default="128x128", help="image size WxH (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="timed steps per variant (default: %(default)s)")
     p.add_argument("--warmup", type=int, default=1, help="untimed steps per variant first (default: %(default)s)")
     p.add_argument("--variants", default=",".join(VARIANTS),
@@ -94,10 +94,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     from ssd_jax.variants import parse_variants
 
-    try:
-        size = parse_size(args.size, multiple=8)
-    except ValueError as e:
-        p.error(f"--size: {e}")
+    size = args.size
     try:
         names = parse_variants(args.variants)
     except ValueError as e:
@@ -120,5 +117,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(xla_flags=False)  # it differentiates: XLA's defaults, as train.run
+    cpu_process.reexec_with_cpu_settings(differentiates=True)  # training steps: XLA's defaults, as train.run
     sys.exit(main())

@@ -6,8 +6,9 @@
 Convention: arrays are NHWC (``[B, H, W, C]``) at every public boundary.
 
 Layout: ``configs`` (every model config), ``params`` (the inference params tree), ``checkpoint``,
-``model`` (the pure forward), ``pipeline`` (the user API), ``infer`` (its CLI); ``models/`` (the
-Flax networks, named as in diffusers), ``ops/`` (convolution backends), ``depth/`` (normalisation,
+``model`` (the pure forward), ``pipeline`` (the user API), ``infer`` (its CLI); ``methods/`` (one
+class per inference method) and ``variants/`` (one class per model variant), each registered by
+name; ``models/`` (the Flax networks, named as in diffusers), ``ops/`` (convolution backends), ``depth/`` (normalisation,
 the least-squares fit, interpolation, metrics, colour maps), ``training/`` (loss, train step,
 optimizer), ``runtime/`` (compile cache, CPU process settings, logging); ``synthetic`` renders the
 demo's scenes.

@@ -18,6 +18,7 @@ import time
 from collections.abc import Mapping
 from glob import escape as glob_escape
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -122,9 +123,13 @@ def read_meta(path: str | Path) -> dict:
 
 
 def decoder_is_vae(path: str | Path, params: Mapping) -> bool:
-    """Whether the checkpoint's D_C decoder is the VAE decoder itself (a fresh conversion). A
-    version-1 checkpoint does not say: it counts as one when all its fusion convs are zero."""
-    meta = read_meta(path)
+    """Whether the checkpoint's D_C decoder is the VAE decoder itself (a fresh conversion)."""
+    return plain_decoder(read_meta(path), params)
+
+
+def plain_decoder(meta: Mapping, params: Mapping) -> bool:
+    """:func:`decoder_is_vae` from a checkpoint's meta (:func:`read_meta`) and params. A version-1
+    checkpoint does not say: it counts as one when all its fusion convs are zero."""
     if "decoder_is_vae" in meta:
         return bool(meta["decoder_is_vae"])
     dc = params["conditional_decoder"]
@@ -132,8 +137,22 @@ def decoder_is_vae(path: str | Path, params: Mapping) -> bool:
                    for k, v in dc.items() if k.startswith("fusion."))
 
 
+class Checkpoint(NamedTuple):
+    """An inference checkpoint as read: params (numpy float32), the config and the meta it came from."""
+
+    params: dict
+    config: SSDConfig
+    meta: dict
+
+
 def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     """``(params, config)``; params as numpy float32 arrays."""
+    params, config, _ = read_checkpoint(path)
+    return params, config
+
+
+def read_checkpoint(path: str | Path) -> Checkpoint:
+    """``(params, config, meta)``, the meta read once; params as numpy float32 arrays."""
     import orbax.checkpoint as ocp
 
     path = Path(path).resolve()
@@ -145,7 +164,7 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     shapes = inference_param_shapes(config)
     params = _restore_as(path, shapes)
     if params is not None:
-        return params, config
+        return Checkpoint(params, config, meta)
     # It does not restore as its meta describes: find out why, and say it.
     _check_stored_sizes(path, shapes)
     try:
@@ -165,7 +184,7 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     if mismatched:
         raise CheckpointError(f"checkpoint {path}: its params do not match the model its meta describes "
                               f"({len(mismatched)} difference(s), e.g. {'; '.join(mismatched[:3])})")
-    return dict(params), config  # it restores only without a target (an older Orbax layout): as it is
+    return Checkpoint(dict(params), config, meta)  # it restores only without a target (an older Orbax layout)
 
 
 def _restore_as(path: Path, shapes: Mapping) -> dict | None:

@@ -26,13 +26,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .runtime import cpu_process, xla_cpu_flags
+from . import methods
+from .runtime import cpu_process
 from .runtime.cli_logging import setup_logging
 from .runtime.errors import os_error_line
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-# ssd_jax.pipeline.ALL_METHODS (not imported here: --help stays fast)
-METHODS = ("ssd", "e2e-ls", "marigold-ls", "marigold-optim", "marigold-dc")
 
 
 class UsageError(Exception):
@@ -128,15 +127,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vis", type=Path, help="colour-mapped depth PNG (or folder)")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                    help="compute dtype; params stay float32 (default: %(default)s; bfloat16 belongs to GPUs)")
-    p.add_argument("--method", choices=METHODS, default="ssd",
-                   help="ssd: Marigold-SSD (default); e2e-ls: the plain VAE decoder without the condition, then "
-                        "least squares (Marigold-E2E + LS; needs a freshly converted, not fine-tuned, checkpoint); "
-                        "marigold-ls: Marigold's multi-step DDIM sampling, then least squares (Marigold + LS; a "
-                        "converted Marigold checkpoint); marigold-optim: the same sampling, then scale and shift by "
-                        "L1 + L2 optimisation (Marigold + optim); marigold-dc: Marigold-DC's guided sampling")
-    p.add_argument("--steps", type=int, default=50, help="marigold-*: DDIM steps (default: %(default)s, the papers')")
+    p.add_argument("--method", choices=methods.names(), default="ssd",
+                   help="; ".join(f"{name}: {methods.get(name).summary}" for name in methods.names())
+                        + " (default: %(default)s; e2e-ls needs a freshly converted Marigold-E2E checkpoint, the "
+                          "marigold-* methods a converted Marigold one)")
+    p.add_argument("--steps", type=int, default=methods.base.DEFAULT_STEPS,
+                   help="marigold-*: DDIM steps (default: %(default)s, the papers')")
     p.add_argument("--ensemble", type=int, default=1, help="marigold-*: ensemble members (default: %(default)s)")
-    p.add_argument("--ensembling", choices=("marigold", "points"),
+    p.add_argument("--ensembling", choices=methods.ENSEMBLINGS,
                    help="marigold-ls/-optim: how members are combined: marigold (aligned to each other as Marigold "
                         "does, then one fit to the points; the default) or points (each fitted to the points, then "
                         "their median; marigold-dc's own)")
@@ -164,9 +162,7 @@ def main(argv=None) -> int:
         from .pipeline import Sampling
 
         try:
-            sampling = Sampling(args.steps, args.ensemble, args.seed, args.ensembling)
-            if args.method in ("marigold-ls", "marigold-optim", "marigold-dc"):
-                sampling = sampling.for_method(args.method)
+            sampling = Sampling(args.steps, args.ensemble, args.seed, args.ensembling).for_method(args.method)
         except InputError as e:
             raise UsageError(f"--{e}") from None
         pairs = _pairs(args.image, args.sparse, args.out, args.vis)
@@ -264,5 +260,5 @@ def _run(args, pairs, inputs, sampling) -> int:
 
 if __name__ == "__main__":
     method = build_parser().parse_known_args()[0].method
-    cpu_process.reexec_with_cpu_settings(xla_flags=not xla_cpu_flags.differentiates([method]))
+    cpu_process.reexec_with_cpu_settings(differentiates=methods.differentiates(method))
     sys.exit(main())

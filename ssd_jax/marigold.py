@@ -31,16 +31,14 @@ from .depth.align import align
 from .model import SSDModel
 from .sampling.ddim import DDIMSchedule, ddim_schedule, ddim_step, x0_and_eps
 
-DEFAULT_STEPS = 50  # the paper's Sec. 3: "DDIM sampler for 50 denoising steps"
-ENSEMBLINGS = ("marigold", "points")  # members aligned to each other, then one fit; or each fitted, then the median
 
-
-def schedule_for(model: SSDModel, steps: int, method: str = "marigold-ls") -> DDIMSchedule:
-    """The checkpoint's DDIM schedule for ``steps``; Marigold-DC replaces its spacing by ``trailing``
-    (``DDIMScheduler.from_config(..., timestep_spacing="trailing")`` in its code)."""
+def schedule_for(model: SSDModel, steps: int, timestep_spacing: str | None = None) -> DDIMSchedule:
+    """The checkpoint's DDIM schedule for ``steps``, its spacing replaced by ``timestep_spacing`` if
+    given (Marigold-DC's ``"trailing"``: ``DDIMScheduler.from_config(..., timestep_spacing="trailing")``
+    in its code)."""
     config = model.config.scheduler
-    if method == "marigold-dc":
-        config = dataclasses.replace(config, timestep_spacing="trailing")
+    if timestep_spacing is not None:
+        config = dataclasses.replace(config, timestep_spacing=timestep_spacing)
     return ddim_schedule(config, steps)
 
 

@@ -4,10 +4,11 @@
   in [-1, 1]: ``m = E(rgb) * s``; UNet on ``concat(m, 0)`` at t = 999 with the empty-prompt
   embedding; ``x0 = sqrt(abar) x_t - sqrt(1 - abar) v``; ``D_C(x0 / s, cond)``; channel mean; clip.
 - :meth:`SSDModel.predict` adds the condition normalisation, the resize back to the input
-  resolution and the least-squares metric fit. ``method="e2e-ls"`` is the paper's single-step
-  baseline (Table 2, Marigold-E2E + LS): the plain VAE decoder, no condition, then the same fit.
-- The early-fusion ablation variants (:mod:`ssd_jax.variants`) encode C with E (or its trainable
-  copy) into 4 more UNet input channels and decode with the plain D.
+  resolution and the least-squares metric fit.
+- How C enters is the model's variant's (:mod:`ssd_jax.variants`): D_C takes it (late fusion), or
+  E (or its trainable copy) encodes it into 4 more UNet input channels and the plain D decodes.
+- The inference methods built on these functions (Marigold-SSD, the E2E + LS and Marigold
+  baselines) are :mod:`ssd_jax.methods`'.
 
 The params tree is :mod:`ssd_jax.params`'s.
 """
@@ -22,15 +23,12 @@ import jax.numpy as jnp
 
 from .configs import ConfigError, SSDConfig
 from .depth.align import align
-from .depth.normalize import apply_range, normalize_depth
 from .models.conditional_decoder import ConditionalDecoder, condition_input
 from .models.unet import UNet2DConditionModel
 from .models.vae import AutoencoderKL
 from .ops import conv_dispatch
 from .params import plain_vae_decoder_params
-from .variants import INTERPOLATED, LATE_FUSION, condition_encoder_group
-
-METHODS = ("ssd", "e2e-ls")  # Marigold-SSD; Marigold-E2E + least squares (the plain decoder D)
+from .variants import LATE_FUSION, get
 
 
 def predicted_x0(model_output, x_t, alpha_bar: float, prediction_type: str):
@@ -64,9 +62,9 @@ class SSDModel:
         self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask, conv_algorithm=conv)
         self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
         self.scaling = config.vae.scaling_factor
-        self.variant = config.variant
+        self.variant = get(config.variant)  # how C enters: ssd_jax.variants
         self.late_fusion = config.variant == LATE_FUSION
-        self.interpolates = config.variant in INTERPOLATED  # C pre-completed on the host (see predict)
+        self.interpolates = self.variant.pre_completes  # C pre-completed on the host (see predict)
         self.remat = remat
 
     @property
@@ -82,7 +80,7 @@ class SSDModel:
     def condition_latent(self, params: Mapping, cond: jax.Array) -> jax.Array:
         """Early fusion: condition image ``[B, H, W, 3]`` -> scaled latent ``[B, H/8, W/8, 4]`` by
         the frozen E or the trainable conditional encoder."""
-        group = condition_encoder_group(self.variant)
+        group = self.variant.condition_group
         return self.vae.apply({"params": params[group]}, cond, method=AutoencoderKL.encode) * self.scaling
 
     def encode_rgb(self, params: Mapping, rgb: jax.Array) -> jax.Array:
@@ -120,52 +118,52 @@ class SSDModel:
         img = vae.apply({"params": plain_vae_decoder_params(params)}, x0 / self.scaling, method=AutoencoderKL.decode)
         return jnp.clip(jnp.mean(img.astype(jnp.float32), axis=-1), -1.0, 1.0)
 
-    def relative_depth(self, params: Mapping, rgb: jax.Array, cond: jax.Array | None, method: str = "ssd") -> jax.Array:
+    def relative_depth(self, params: Mapping, rgb: jax.Array, cond: jax.Array) -> jax.Array:
         """``rgb [B, H, W, 3]`` in [-1, 1], condition image ``[B, H, W, 3|4]`` -> ``[B, H, W]`` in [-1, 1]."""
-        return self.relative_from_latent(params, self.encode_rgb(params, rgb), cond, method)
+        return self.relative_from_latent(params, self.encode_rgb(params, rgb), cond)
 
-    def relative_from_latent(self, params: Mapping, rgb_latent: jax.Array, cond: jax.Array | None,
-                             method: str = "ssd") -> jax.Array:
+    def relative_from_latent(self, params: Mapping, rgb_latent: jax.Array, cond: jax.Array) -> jax.Array:
         """As :meth:`relative_depth` from the scaled RGB latent (training holds it frozen)."""
-        if method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-        if method == "e2e-ls":
-            if not self.late_fusion:
-                raise ValueError(f"e2e-ls runs the late-fusion UNet; this is a {self.variant} model")
-            return self.decode_plain(params, self.denoise(params, rgb_latent))
-        if self.late_fusion:
-            return self.decode(params, self.denoise(params, rgb_latent), cond)
-        x0 = self.denoise(params, rgb_latent, self.condition_latent(params, cond))
-        return self.decode_plain(params, x0, remat=self.remat)
+        return self.variant.relative(self, params, rgb_latent, cond)
+
+    def relative_plain(self, params: Mapping, rgb: jax.Array) -> jax.Array:
+        """The late-fusion model without C: its UNet's single step decoded by the plain D
+        (Marigold-E2E's own prediction; D_C's ``decoder`` is D in a fresh conversion)."""
+        if not self.late_fusion:
+            raise ValueError(f"the plain decoder runs the late-fusion UNet; this is a {self.variant} model")
+        return self.decode_plain(params, self.denoise(params, self.encode_rgb(params, rgb)))
+
+    def condition_from_points(self, sparse_proc: jax.Array, valid_proc: jax.Array,
+                              dense_proc: jax.Array | None = None) -> jax.Array:
+        """The points on the processing grid ``[B, Hp, Wp]`` metres (and a pre-completing
+        variant's completion ``dense_proc``) -> the condition image ``[B, Hp, Wp, 3|4]``."""
+        return self.condition(*self.variant.condition_depth(sparse_proc, valid_proc, dense_proc))
 
     def predict(self, params: Mapping, rgb: jax.Array, sparse_proc: jax.Array, valid_proc: jax.Array,
-                sparse: jax.Array, valid: jax.Array, crop: tuple[int, int] | None = None, method: str = "ssd",
+                sparse: jax.Array, valid: jax.Array, crop: tuple[int, int] | None = None,
                 dense_proc: jax.Array | None = None):
         """Full forward.
 
         rgb ``[B, Hp, Wp, 3]`` in [-1, 1] (processing grid, padded to a multiple of 8);
         sparse_proc/valid_proc ``[B, Hp, Wp]`` the sparse metres moved onto that grid;
         sparse/valid ``[B, H, W]`` the original sparse metres (the fit happens there);
-        crop: the unpadded processing size; method: ``"ssd"`` or ``"e2e-ls"`` (no condition);
+        crop: the unpadded processing size;
         dense_proc ``[B, Hp, Wp]``: the ``frozen_vae_interpolated`` variant's C, the sparse grid
         pre-completed by the barycentric interpolation (metres, 0 where not), made on the host.
         The condition is normalised by the sparse points' own 2nd/98th percentiles.
         Returns ``(depth [B, H, W] metres, relative [B, H, W] in [-1, 1], degenerate [B] bool)``.
         """
-        cond = None
-        if method == "ssd":
-            norm, lo, hi = normalize_depth(sparse_proc, valid_proc)
-            cond_valid = valid_proc
-            if self.interpolates:
-                if dense_proc is None:
-                    raise ValueError("the frozen_vae_interpolated model takes dense_proc, the interpolated condition")
-                cond_valid = dense_proc > 0
-                norm = apply_range(dense_proc, cond_valid, lo, hi)
-            cond = self.condition(norm, cond_valid)
-        rel = self.relative_depth(params, rgb, cond, method)
-        if crop is not None:
-            rel = rel[:, : crop[0], : crop[1]]
-        if rel.shape[1:] != sparse.shape[1:]:
-            rel = jax.image.resize(rel, (rel.shape[0],) + tuple(sparse.shape[1:]), "linear", antialias=False)
-        depth, degenerate = align(rel, sparse, valid)
-        return depth, rel, degenerate
+        rel = self.relative_depth(params, rgb, self.condition_from_points(sparse_proc, valid_proc, dense_proc))
+        return fit_relative(rel, sparse, valid, crop)
+
+
+def fit_relative(rel: jax.Array, sparse: jax.Array, valid: jax.Array, crop: tuple[int, int] | None = None):
+    """Relative depth ``[B, Hp, Wp]`` on the padded processing grid -> unpadded to ``crop``, resized
+    to the points' ``[B, H, W]`` (bilinear) and fitted to them by least squares:
+    ``(depth [B, H, W] metres, relative [B, H, W], degenerate [B] bool)``."""
+    if crop is not None:
+        rel = rel[:, : crop[0], : crop[1]]
+    if rel.shape[1:] != sparse.shape[1:]:
+        rel = jax.image.resize(rel, (rel.shape[0],) + tuple(sparse.shape[1:]), "linear", antialias=False)
+    depth, degenerate = align(rel, sparse, valid)
+    return depth, rel, degenerate

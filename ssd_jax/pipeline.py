@@ -1,9 +1,10 @@
 """The user-facing inference API: ``Pipeline.from_checkpoint(path)(image, sparse) -> depth``.
 
-Host side (numpy) around :class:`ssd_jax.model.SSDModel`'s jitted forward: input checks,
-Marigold's processing resolution (longer side to N, bilinear + antialias, edge padding to a
-multiple of the VAE's downsampling factor, 8 for SD2's, as diffusers' Marigold pipelines pad) and
-the sparse points moved onto that grid.
+Host side (numpy) shared by every method: input checks, Marigold's processing resolution (longer
+side to N, bilinear + antialias, edge padding to a multiple of the VAE's downsampling factor, 8
+for SD2's, as diffusers' Marigold pipelines pad), the sparse points moved onto that grid, and the
+choice of the method's compiled forward that fits in memory. What runs on that sample is the
+method's (:mod:`ssd_jax.methods`).
 """
 
 from __future__ import annotations
@@ -20,25 +21,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import marigold
-from .checkpoint import CheckpointError, decoder_is_vae, load_checkpoint, read_meta
-from .configs import SAMPLING_OPTIONS, SSDConfig
-from .depth.ensemble import ensemble_marigold
-from .depth.interpolation import interpolate_batch
-from .marigold import to_input_size
-from .model import METHODS, SSDModel
+from . import methods
+from .checkpoint import read_checkpoint
+from .configs import SSDConfig
+from .methods import Inputs, Sampling
+from .model import SSDModel
 from .runtime import memory
+from .runtime.errors import InputError
 from .runtime.reading import pil_to_rgb, read_npy, read_rgb
 from .sizes import format_size
-from .variants import LATE_FUSION
 
 log = logging.getLogger(__name__)
 DEFAULT_PROCESSING_RESOLUTION = 768
 LATENT_FACTOR = 8
-
-
-class InputError(ValueError):
-    """An image or sparse depth map that the pipeline cannot use; the message names the problem."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -161,127 +156,51 @@ class Prediction:
     scale_shift_degenerate: bool
 
 
-MULTISTEP = ("marigold-ls", "marigold-optim", "marigold-dc")
-FITS = {"marigold-ls": "ls", "marigold-optim": "optim"}  # Marigold's sampling, then this fit to the points
-ALL_METHODS = (*METHODS, *MULTISTEP)
-PLAIN_DECODER_METHODS = ("e2e-ls", *MULTISTEP)  # need D itself: a freshly converted checkpoint
-
-
-@dataclasses.dataclass(frozen=True)
-class Sampling:
-    """Multi-step settings (``marigold-ls``, ``marigold-optim``, ``marigold-dc``): DDIM steps,
-    ensemble members, the seed of their x_T, and how members are combined (``ensembling``:
-    ``"marigold"``, aligned to each other and then fitted once, Marigold's and the default of
-    ``marigold-ls``/``-optim``; ``"points"``, each fitted to the points and then their median,
-    Marigold-DC's own and its only one; None: the method's default)."""
-
-    steps: int = marigold.DEFAULT_STEPS
-    ensemble: int = 1
-    seed: int = 2024  # Marigold-DC's default
-    ensembling: str | None = None
-
-    def __post_init__(self):
-        for name, low, high in (("steps", 1, 100_000), ("ensemble", 1, 10_000), ("seed", 0, 2**32 - 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= value <= high:
-                raise InputError(f"{name} must be an integer in [{low}, {high}], got {value!r}")
-        if self.ensembling is not None and self.ensembling not in marigold.ENSEMBLINGS:
-            raise InputError(f"ensembling must be one of {', '.join(marigold.ENSEMBLINGS)}, got {self.ensembling!r}")
-
-    def for_method(self, method: str) -> Sampling:
-        """These settings with the method's own ensembling filled in; Marigold-DC refuses ``marigold``."""
-        if method == "marigold-dc":
-            if self.ensembling == "marigold":
-                raise InputError("ensembling marigold (members aligned to each other) is for marigold-ls/-optim; "
-                                 "marigold-dc combines its members by the median of their metric maps (points)")
-            return dataclasses.replace(self, ensembling="points")
-        return dataclasses.replace(self, ensembling=self.ensembling or "marigold")
-
-
-def prompt_problem(config: SSDConfig, method: str) -> str | None:
-    """Why ``method`` cannot run on a checkpoint of ``config`` with its empty-prompt embedding, or
-    None. A multi-step method needs the embedding its Marigold UNet was trained with: recorded, and
-    for a Marigold model the 2-token one (``do_not_pad``). A model of unknown kind runs with the
-    embedding it was converted with (``Pipeline.from_checkpoint`` warns)."""
-    if method not in MULTISTEP:
-        return None
-    again = ("convert the Marigold folder again (python -m convert --src DIR --out CKPT; a Marigold folder gets its "
-             "2-token embedding)")
-    if config.prompt_padding is None:
-        return (f"it was converted before ssd-jax recorded how the empty prompt was tokenised, and {method} needs "
-                f"the embedding its UNet was trained with (Marigold's: 2 tokens, not padded): {again}")
-    if config.model_family == "marigold" and config.prompt_padding != "do_not_pad":
-        return (f"it is a Marigold model converted with the {config.prompt_tokens}-token ({config.prompt_padding}) "
-                f"empty-prompt embedding, but Marigold's UNet was trained with the 2-token one (do_not_pad): {again}")
-    return None
+__all__ = ["DEFAULT_PROCESSING_RESOLUTION", "InputError", "Pipeline", "Prediction", "Sampling", "prepare_image",
+           "prepare_sparse", "processing_size", "resize_and_pad", "sparse_to_grid"]
 
 
 class Pipeline:
     """``Pipeline.from_checkpoint(path)(image, sparse) -> depth [H, W] float32 metres``.
 
-    ``method``: ``"ssd"`` (Marigold-SSD), ``"e2e-ls"`` (the plain VAE decoder without the
-    condition, then the least-squares fit: Marigold-E2E + LS on a freshly converted checkpoint) or
-    ``"marigold-ls"`` / ``"marigold-optim"`` (Marigold's multi-step DDIM sampling, ``sampling``, the
-    members ensembled as ``sampling.ensembling`` says, then least squares / the L1 + L2 optimisation:
-    Marigold + LS / + optim on a converted Marigold checkpoint, :mod:`ssd_jax.marigold`) or
-    ``"marigold-dc"`` (Marigold-DC's guided sampling from the same checkpoint). Marigold's
-    ensembling of several members runs on the host between two jitted parts.
+    ``method``: a name of :mod:`ssd_jax.methods` (``methods.names()``): ``"ssd"`` (Marigold-SSD),
+    ``"e2e-ls"`` (Marigold-E2E + LS on a freshly converted checkpoint), ``"marigold-ls"`` /
+    ``"marigold-optim"`` / ``"marigold-dc"`` (Marigold's multi-step sampling with ``sampling``'s
+    settings, on a converted Marigold checkpoint). The method object is ``self.runner``.
     """
 
     def __init__(self, params: Mapping, config: SSDConfig, dtype: Any = jnp.float32,
                  processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd",
                  conv_algorithm: str | None = None, sampling: Sampling | None = None):
-        if method not in ALL_METHODS:
-            raise ValueError(f"method must be one of {ALL_METHODS}, got {method!r}")
-        if method != "ssd" and config.variant != LATE_FUSION:
-            raise ValueError(f"{method} runs a converted Marigold(-E2E) model; this is a {config.variant} "
-                             "(early-fusion ablation) model, which runs as ssd")
+        kind = methods.get(method)
+        problem = kind.config_problem(config)
+        if problem:
+            raise ValueError(f"{method} cannot run this model: {problem}")
         _check_resolution(processing_resolution)
         self.model = SSDModel(config, dtype, conv_algorithm=conv_algorithm)
         self.params = jax.device_put(jax.tree_util.tree_map(jnp.asarray, dict(params)))
         self.processing_resolution = processing_resolution
         self.method = method
-        self.sampling = (sampling or Sampling()).for_method(method) if method in MULTISTEP else (sampling or Sampling())
-        self._finish = None  # marigold-ls/-optim, Marigold's ensembling of several members: the fit, after it
-        if method == "marigold-dc":  # D's activations kept for its backward where they fit, else recomputed
-            schedule = marigold.schedule_for(self.model, self.sampling.steps, method)
-            self._forwards = [jax.jit(lambda params, rgb, noise, sparse, valid, crop, remat=remat: marigold.predict_dc(
-                self.model, params, rgb, noise, sparse, valid, schedule, crop, remat=remat), static_argnames=("crop",))
-                for remat in (False, True)]
-        elif method in MULTISTEP and self.sampling.ensembling == "marigold" and self.sampling.ensemble > 1:
-            schedule, fit = marigold.schedule_for(self.model, self.sampling.steps, method), FITS[method]
-            self._forwards = [jax.jit(lambda params, rgb, noise, crop: marigold.sample_relative(
-                self.model, params, rgb, noise, schedule, crop), static_argnames=("crop",))]
-            self._finish = jax.jit(lambda unit, sparse, valid: marigold.fit_to_points(unit, sparse, valid, fit))
-        elif method in MULTISTEP:  # one member, or each member fitted to the points
-            schedule, fit = marigold.schedule_for(self.model, self.sampling.steps, method), FITS[method]
-            self._forwards = [jax.jit(lambda params, rgb, noise, sparse, valid, crop: marigold.predict_ls(
-                self.model, params, rgb, noise, sparse, valid, schedule, crop, fit), static_argnames=("crop",))]
-        elif self.model.interpolates:  # C pre-completed on the host, passed as ``dense_proc``
-            self._forwards = [jax.jit(lambda params, rgb, sparse_proc, valid_proc, sparse, valid, dense_proc, crop:
-                                      self.model.predict(params, rgb, sparse_proc, valid_proc, sparse, valid, crop,
-                                                         method, dense_proc), static_argnames=("crop",))]
-        else:
-            self._forwards = [jax.jit(functools.partial(self.model.predict, method=method), static_argnames=("crop",))]
+        self.runner = kind(self.model, sampling)
+        self.sampling = self.runner.sampling
         self._compiled: dict = {}  # (input shapes, processing size) -> compiled forward
 
     def _compiled_for(self, args: tuple, size: tuple[int, int]):
-        """The forward compiled for these shapes: the first of ``_forwards`` (fastest first) that
-        fits in free memory."""
+        """The forward compiled for these shapes: the first of the method's forwards (fastest
+        first) that fits in free memory."""
         key = (tuple(a.shape for a in args[1:]), size)
         if key not in self._compiled:
-            for forward in self._forwards:
+            for forward in self.runner.forwards:
                 compiled = forward.lower(*args, crop=size).compile()
                 short = memory.shortfall(compiled, jax.devices()[0])
                 if short is None:
                     break
             else:
                 need, free = short
-                members = f" for {self.sampling.ensemble} ensemble members" if self.method in MULTISTEP else ""
-                fix = "lower the processing resolution" + (" or --ensemble" if self.method in MULTISTEP else "")
-                raise InputError(f"at processing size {format_size(size)} the forward{members} needs "
+                raise InputError(f"at processing size {format_size(size)} the forward{self.runner.workload()} needs "
                                  f"{need / 2**30:.1f} GiB beyond the weights, and {free / 2**30:.1f} GiB are free: "
-                                 f"{fix} (the default resolution is {DEFAULT_PROCESSING_RESOLUTION})")
+                                 f"{self.runner.memory_advice()} (the default resolution is "
+                                 f"{DEFAULT_PROCESSING_RESOLUTION})")
             self._compiled[key] = compiled
         return self._compiled[key]
 
@@ -289,28 +208,11 @@ class Pipeline:
     def from_checkpoint(cls, path: str | Path, dtype: Any = jnp.float32,
                         processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd",
                         conv_algorithm: str | None = None, sampling: Sampling | None = None) -> Pipeline:
-        """``method="e2e-ls"`` needs a checkpoint whose D_C decoder is still the VAE's (``python -m
-        convert`` of a Marigold-E2E folder): a fine-tuned SSD checkpoint raises ``CheckpointError``."""
-        params, config = load_checkpoint(path)
-        if method != "ssd" and config.variant != LATE_FUSION:
-            raise CheckpointError(f"{path} is a {config.variant} model (an early-fusion ablation variant): it runs "
-                                  f"as ssd; {method} runs from a converted Marigold(-E2E) checkpoint")
-        if method in MULTISTEP and not set(SAMPLING_OPTIONS) <= set(read_meta(path)["config"]["scheduler"]):
-            raise CheckpointError(
-                f"{path} was converted before ssd-jax kept the scheduler's sampling options (timestep_spacing, "
-                f"steps_offset, ...), which {method} needs: convert the Marigold folder again")
-        problem = prompt_problem(config, method)
-        if problem:
-            raise CheckpointError(f"{path}: {problem}")
-        if method in MULTISTEP and config.model_family is None and config.prompt_padding != "do_not_pad":
-            log.warning("%s: %s runs with the checkpoint's %d-token (%s) empty-prompt embedding; convert could not "
-                        "tell the folder's kind, and a Marigold v1-0 UNet was trained with the 2-token one "
-                        "(convert --prompt-padding do-not-pad)", path, method, config.prompt_tokens, config.prompt_padding)
-        if method in PLAIN_DECODER_METHODS and not decoder_is_vae(path, params):
-            source = "Marigold-E2E" if method == "e2e-ls" else "Marigold"
-            raise CheckpointError(
-                f"{path} is a fine-tuned Marigold-SSD checkpoint: it has no plain VAE decoder, so {method} cannot run "
-                f"from it; convert the {source} folder itself (python -m convert --src DIR --out CKPT)")
+        """A checkpoint the method cannot run raises ``CheckpointError`` naming why (``e2e-ls`` and
+        the Marigold methods need a fresh conversion, whose D_C decoder is still the VAE's)."""
+        kind = methods.get(method)
+        params, config, meta = read_checkpoint(path)
+        kind.check_checkpoint(path, params, config, meta)
         return cls(params, config, dtype, processing_resolution, method, conv_algorithm, sampling)
 
     def __call__(self, image: Any, sparse: Any, processing_resolution: int | None = None,
@@ -335,25 +237,9 @@ class Pipeline:
         psize = (padded(size[0], factor), padded(size[1], factor))
         self._check_input_fits(psize, size)
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
-        rgb_proc = resize_and_pad(jnp.asarray(rgb[None]), size, psize)
-        if self.method in MULTISTEP:
-            noise = self.initial_noise(psize)
-            if self._finish is not None:  # Marigold's ensembling: members aligned to each other on the host
-                args = (self.params, rgb_proc, noise)
-                members = np.asarray(self._compiled_for(args, size)(*args), np.float32)[0]  # [E, H', W'] in [-1, 1]
-                unit = ensemble_marigold((members + 1.0) / 2.0)
-                out, degenerate = self._finish(jnp.asarray(unit[None]), jnp.asarray(depth[None]), jnp.asarray(valid[None]))
-                rel = to_input_size(unit[None] * 2.0 - 1.0, (h, w))
-            else:
-                args = (self.params, rgb_proc, noise, jnp.asarray(depth[None]), jnp.asarray(valid[None]))
-                out, rel, degenerate = self._compiled_for(args, size)(*args)
-                rel = to_input_size(rel[:, 0], (h, w))  # the first member's relative depth
-        else:
-            args = (self.params, rgb_proc, jnp.asarray(grid[None]), jnp.asarray(grid_valid[None]),
-                    jnp.asarray(depth[None]), jnp.asarray(valid[None]))
-            if self.model.interpolates:
-                args += (jnp.asarray(interpolate_batch(grid[None], grid_valid[None], size)),)
-            out, rel, degenerate = self._compiled_for(args, size)(*args)
+        inputs = Inputs(resize_and_pad(jnp.asarray(rgb[None]), size, psize), grid, grid_valid, depth, valid, size, psize)
+        args = (self.params, *self.runner.arguments(inputs))
+        out, rel, degenerate = self.runner.finish(self._compiled_for(args, size)(*args), inputs)
         degenerate = bool(np.asarray(degenerate)[0])
         if degenerate:
             log.warning("the prediction is constant over the sparse points: depth set to their mean")
@@ -367,10 +253,8 @@ class Pipeline:
         return Prediction(depth_out, np.asarray(rel[0], np.float32), degenerate)
 
     def initial_noise(self, padded_size: tuple[int, int]) -> jax.Array:
-        """The members' x_T ``[1, E, h, w, C]`` for a padded processing size: ``jax.random.normal`` of the seed."""
-        s = self.sampling
-        return jax.random.normal(jax.random.PRNGKey(s.seed), (1, s.ensemble, *marigold.latent_size(self.model, padded_size),
-                                                              self.model.config.vae.latent_channels))
+        """A multi-step method's members' x_T ``[1, E, h, w, C]`` for a padded processing size."""
+        return self.runner.initial_noise(padded_size)
 
     def _check_input_fits(self, psize: tuple[int, int], size: tuple[int, int]) -> None:
         """Refuse a processing size before anything of its size is allocated: its first VAE

@@ -1,3 +1,4 @@
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -28,11 +29,12 @@ def _highest_precision():
 
 @pytest.fixture(autouse=True, scope="session")
 def _torch_threads():
-    import torch
+    """torch on every core, where torch is installed (the ``core`` tests also run without it)."""
+    if importlib.util.find_spec("torch") is not None:
+        import torch
 
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+        torch.set_num_threads(max(1, os.cpu_count() or 1))
     yield
-
 
 
 

@@ -117,7 +117,7 @@ def test_cpu_environment_adds_each_missing_setting_once():
     env, added = cpu_process.cpu_environment({"JAX_PLATFORMS": "cpu"})
     assert any(line.startswith("XLA_FLAGS+=") for line in added)
     assert cpu_process.cpu_environment(env) == (env, [])  # a re-run adds nothing: no second exec
-    heap_only, added = cpu_process.cpu_environment({"JAX_PLATFORMS": "cpu"}, xla_flags=False)  # train.run
+    heap_only, added = cpu_process.cpu_environment({"JAX_PLATFORMS": "cpu"}, differentiates=True)  # train.run
     assert "XLA_FLAGS" not in heap_only and not any(line.startswith("XLA_FLAGS") for line in added)
     assert cpu_process.cpu_environment({"JAX_PLATFORMS": "cuda"}) == ({"JAX_PLATFORMS": "cuda"}, [])
 
@@ -132,8 +132,12 @@ def test_the_ynn_flags_leave_ynnpack_no_dot_or_reduce(tmp_path):
 
 
 def test_differentiating_processes_keep_xla_defaults():
-    assert xla_cpu_flags.differentiates(["marigold-dc"]) and xla_cpu_flags.differentiates(["ssd"], train=True)
-    assert not xla_cpu_flags.differentiates(["ssd", "e2e-ls", "marigold-ls", "interpolation"])
+    from ssd_jax import methods
+
+    assert [m for m in methods.names() if methods.differentiates(m)] == ["marigold-dc"]
+    assert not methods.differentiates("interpolation")  # eval.run's method without a model
+    env = {"JAX_PLATFORMS": "cpu", host_malloc.OPT_OUT: "1"}
+    assert cpu_process.cpu_environment(env, differentiates=True) == (env, [])
 
 
 @pytest.mark.parametrize("module, args, flags", [
@@ -146,11 +150,11 @@ def test_differentiating_processes_keep_xla_defaults():
 ])
 def test_entry_points_set_the_ynn_flags_unless_they_differentiate(tmp_path, module, args, flags):
     """Each entry point decides from its own command line, before JAX starts (here it then fails
-    on a missing input or a bad size, after the decision)."""
+    on a missing input or a bad option value, after the decision)."""
     missing = str(tmp_path / "missing")
     rest = {"ssd_jax.infer": ["--checkpoint", missing, "--image", missing, "--sparse", missing, "--out", missing],
             "eval.run": ["--data", missing, "--out", missing],
-            "speed.timing": ["--sizes", "bogus"]}[module]
+            "speed.timing": ["--dc-steps", "0"]}[module]
     environ = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_cpu_flags.OPT_OUT)}
     environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **{host_malloc.OPT_OUT: "1"})
     run = subprocess.run([sys.executable, "-m", module, *args, *rest], env=environ, capture_output=True, text=True,

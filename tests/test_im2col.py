@@ -10,6 +10,8 @@ from ssd_jax.models.layers import conv
 from ssd_jax.ops import conv_dispatch
 from ssd_jax.ops.im2col import im2col_conv
 
+pytestmark = pytest.mark.core
+
 
 def rel(a, b):
     return float(jnp.abs(a - b).max() / jnp.abs(b).max())

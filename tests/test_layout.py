@@ -5,11 +5,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.core
+
 ROOT = Path(__file__).resolve().parents[1]
 # Inside ssd_jax, a module may import only from its own part or from parts of a lower rank.
 RANK = {"runtime": 0, "configs": 1, "sizes": 1, "ops": 1, "depth": 1, "synthetic": 1, "sampling": 2, "models": 2, "variants": 2,
         "params": 3,
-        "checkpoint": 4, "model": 4, "marigold": 5, "pipeline": 6, "training": 6, "infer": 7}
+        "checkpoint": 4, "model": 4, "marigold": 5, "methods": 6, "training": 6, "pipeline": 7, "infer": 8}
 
 
 def imports(path: Path) -> set[str]:
@@ -88,3 +92,14 @@ def test_the_inference_api_loads_without_torch():
             "sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_core_tests_import_only_the_core():
+    """A test module marked ``core`` runs in CI's venv without torch and the extras
+    (``pip install -e ".[test]"``): it may import ssd_jax and the core's dependencies only."""
+    outside = {"torch", "diffusers", "transformers", "grain", "h5py", "tensorboardX", "tqdm", "helpers",
+               *(set(MAY_IMPORT) - {"ssd_jax"})}
+    core = [p for p in sorted((ROOT / "tests").glob("test_*.py")) if "pytestmark = pytest.mark.core" in p.read_text()]
+    assert {p.name for p in core} >= {"test_core.py", "test_layout.py"}
+    bad = [f"{p.name} imports {m}" for p in core for m in sorted(imports(p)) if m.split(".")[0] in outside]
+    assert not bad, bad

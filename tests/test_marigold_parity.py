@@ -18,6 +18,7 @@ from convert.torch_marigold import TorchMarigoldLS
 from convert.torch_models import to_nchw
 from ssd_jax import marigold
 from ssd_jax.checkpoint import load_checkpoint
+from ssd_jax.methods.marigold_dc import MarigoldDC
 from ssd_jax.model import SSDModel
 
 pytestmark = pytest.mark.parity
@@ -83,7 +84,7 @@ def test_tiny_marigold_dc_matches_torch(tiny, steps, members):
     model = SSDModel(config)
     rgb, sparse, noise = _inputs(32, 40, members, marigold.latent_size(model, (32, 40)))
     want = ref(to_nchw(rgb), torch.from_numpy(sparse[0]), to_nchw(noise[0]), steps).detach().numpy()
-    schedule = marigold.schedule_for(model, steps, "marigold-dc")
+    schedule = marigold.schedule_for(model, steps, MarigoldDC.timestep_spacing)
     assert schedule.timesteps[0] == 999  # trailing (leading would start at 500 for 2 steps)
     fwd = jax.jit(lambda p, r, n, s, v: marigold.predict_dc(model, p, r, n, s, v, schedule))
     depth, rel, _ = fwd(params, jnp.asarray(rgb), jnp.asarray(noise), jnp.asarray(sparse), jnp.asarray(sparse > 0))

@@ -188,5 +188,5 @@ def _main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(xla_flags=False)  # as train.run: the kept heap only
+    cpu_process.reexec_with_cpu_settings(differentiates=True)  # as train.run: the kept heap only
     sys.exit(main())

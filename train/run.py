@@ -125,5 +125,5 @@ def _main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(xla_flags=False)  # the kept heap only: see cpu_process
+    cpu_process.reexec_with_cpu_settings(differentiates=True)  # training: the kept heap only
     sys.exit(main())

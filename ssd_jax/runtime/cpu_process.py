@@ -14,9 +14,9 @@ import sys
 from . import host_malloc, xla_cpu_flags
 
 
-def cpu_environment(environ: dict, xla_flags: bool = True) -> tuple[dict, list[str]]:
-    """``environ`` with the CPU settings it lacks (the YNNPACK flags only with ``xla_flags``), and
-    one line per setting added (empty where nothing changes)."""
+def cpu_environment(environ: dict, differentiates: bool = False) -> tuple[dict, list[str]]:
+    """``environ`` with the CPU settings it lacks (the YNNPACK flags only where the process does not
+    ``differentiate``: ``xla_cpu_flags``), and one line per setting added (empty where nothing changes)."""
     on_cpu = host_malloc.jax_runs_on_cpu(environ)
     env, added = environ, []
     heap = host_malloc.kept_heap_environment(env, host_malloc.glibc_version(), on_cpu)
@@ -24,7 +24,7 @@ def cpu_environment(environ: dict, xla_flags: bool = True) -> tuple[dict, list[s
         env = heap
         added.append(f"GLIBC_TUNABLES={env['GLIBC_TUNABLES']} (keeps XLA:CPU's freed memory: fewer page "
                      f"faults, peak memory held until exit; {host_malloc.OPT_OUT}=1 opts out)")
-    flags = xla_cpu_flags.ynn_flags_environment(env, on_cpu) if xla_flags else None
+    flags = None if differentiates else xla_cpu_flags.ynn_flags_environment(env, on_cpu)
     if flags is not None:
         env = flags
         added.append(f"XLA_FLAGS+={xla_cpu_flags.SETTING} (YNNPACK for convolutions only: faster dots "
@@ -38,14 +38,14 @@ def _jax_backend_started() -> bool:
     return bool(getattr(bridge, "_backends", None))
 
 
-def reexec_with_cpu_settings(xla_flags: bool = True) -> None:
+def reexec_with_cpu_settings(differentiates: bool = False) -> None:
     """At a command-line entry point's start (``if __name__ == "__main__"``, never in a library
     call): apply the missing CPU settings. ``XLA_FLAGS`` alone is set in this process (JAX has not
     started its backend yet); the kept heap needs a re-run of this same command line, which then
-    gets both. ``xla_flags=False`` for long-running training: the YNNPACK flags speed up the cached
-    load but slowed the demo's training ~37% (206 -> 283 s). Before a re-run stdout/stderr are
-    flushed; open files, the working directory and the arguments carry over."""
-    env, added = cpu_environment(dict(os.environ), xla_flags)
+    gets both. ``differentiates``: the process runs backward passes (training, Marigold-DC), which
+    the YNNPACK flags slow down (``xla_cpu_flags``), so it keeps XLA's. Before a re-run
+    stdout/stderr are flushed; open files, the working directory and the arguments carry over."""
+    env, added = cpu_environment(dict(os.environ), differentiates)
     if not added:
         return
     if env.get("GLIBC_TUNABLES") == os.environ.get("GLIBC_TUNABLES") and not _jax_backend_started():

@@ -1,9 +1,14 @@
-"""One line for an operating-system error: a full disk, an unwritable or unreadable path."""
+"""The errors a user sees as one line: bad input (``InputError``) and an operating-system error
+(a full disk, an unwritable or unreadable path)."""
 
 from __future__ import annotations
 
 import errno
 import logging
+
+
+class InputError(ValueError):
+    """An image, sparse depth map or setting that the pipeline cannot use; the message names the problem."""
 
 
 def os_error_line(e: OSError) -> str:

@@ -1,14 +1,5 @@
-"""The paper's fusion variants (Sec. 5, "Late vs Early fusion"): what each model holds, what it
-trains, and how each is built from a late-fusion tree (a converted Marigold-E2E checkpoint).
-
-- ``late_fusion`` (the paper's method): D_C, the conditional decoder, takes C at 5 levels.
-- ``frozen_vae_sparse``: C (normalised to [-1, 1], 0 where missing, replicated to 3 channels) is
-  encoded by the frozen E, scaled by the latent factor, and enters the UNet through 4 extra input
-  channels; the plain VAE decoder D decodes. Only the UNet trains.
-- ``frozen_vae_interpolated``: the same with C pre-completed by the barycentric interpolation
-  (:mod:`ssd_jax.depth.interpolation`; 0 outside the points' convex hull, missing there).
-- ``conditional_encoder``: a trainable copy of E (``conditional_encoder``, initialised from E)
-  encodes C into the extra channels; UNet and this encoder train, D stays frozen.
+"""Params trees of the variants: an early variant's tree from a late-fusion one (a converted
+Marigold-E2E checkpoint), and its pieces.
 
 The early variants' UNet input is ``concat(E(rgb) s, x_t, E'(C) s)`` (12 channels): the first 8
 keep Marigold's order, the condition is appended. The paper does not say how the 4 new ``conv_in``
@@ -17,16 +8,6 @@ channels start; as Marigold widens the UNet for its RGB latent (its trainer repe
 inputs is unchanged), the condition channels get a copy of the depth latent's weights and both
 copies are halved. With the single step's ``x_t = 0``, the UNet at init sees half the depth
 weights applied to the condition latent.
-
-Param groups (top level of the tree, as :mod:`ssd_jax.params`):
-
-==========================  ==========================================================  ===================================
-variant                     groups                                                      trained
-==========================  ==========================================================  ===================================
-late_fusion                 vae_encoder, unet, conditional_decoder, text_embedding     unet, conditional_decoder
-frozen_vae_*                vae_encoder, unet, vae_decoder, text_embedding             unet
-conditional_encoder         vae_encoder, conditional_encoder, unet, vae_decoder, ...   unet, conditional_encoder
-==========================  ==========================================================  ===================================
 """
 
 from __future__ import annotations
@@ -36,24 +17,10 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from .configs import VARIANTS, ConfigError, SSDConfig
+from ..configs import VARIANTS, SSDConfig
+from .base import check_variant
 
 LATE_FUSION = "late_fusion"
-EARLY_FUSION = tuple(v for v in VARIANTS if v != LATE_FUSION)
-INTERPOLATED = ("frozen_vae_interpolated",)  # C is pre-completed before it is encoded
-
-_GROUPS = {
-    "late_fusion": ("vae_encoder", "unet", "conditional_decoder", "text_embedding"),
-    "frozen_vae_sparse": ("vae_encoder", "unet", "vae_decoder", "text_embedding"),
-    "frozen_vae_interpolated": ("vae_encoder", "unet", "vae_decoder", "text_embedding"),
-    "conditional_encoder": ("vae_encoder", "conditional_encoder", "unet", "vae_decoder", "text_embedding"),
-}
-_TRAINED = {
-    "late_fusion": ("unet", "conditional_decoder"),
-    "frozen_vae_sparse": ("unet",),
-    "frozen_vae_interpolated": ("unet",),
-    "conditional_encoder": ("unet", "conditional_encoder"),
-}
 
 
 def encoder_of(vae: Mapping) -> dict:
@@ -84,33 +51,6 @@ def parse_variants(text: str, allowed: tuple[str, ...] = VARIANTS) -> list[str]:
     if unknown or not names:
         raise ValueError(f"{', '.join(unknown) or 'none given'}: each must be one of {', '.join(allowed)}")
     return names
-
-
-def check_variant(variant: str) -> str:
-    if variant not in VARIANTS:
-        raise ConfigError(f"variant {variant!r} is unknown (one of {', '.join(VARIANTS)})")
-    return variant
-
-
-def groups(variant: str) -> tuple[str, ...]:
-    """The top-level groups of a ``variant`` model's params tree."""
-    return _GROUPS[check_variant(variant)]
-
-
-def trained_groups(variant: str) -> tuple[str, ...]:
-    """The groups fine-tuning updates; the others are frozen (no gradient, no optimizer state)."""
-    return _TRAINED[check_variant(variant)]
-
-
-def frozen_groups(variant: str) -> tuple[str, ...]:
-    return tuple(g for g in groups(variant) if g not in trained_groups(variant))
-
-
-def condition_encoder_group(variant: str) -> str:
-    """The group whose encoder turns an early variant's C into the UNet's extra latent."""
-    if variant == LATE_FUSION:
-        raise ValueError("the late-fusion model has no condition latent: D_C takes C")
-    return "conditional_encoder" if variant == "conditional_encoder" else "vae_encoder"
 
 
 def widen_conv_in(unet: Mapping, latent_channels: int) -> dict:

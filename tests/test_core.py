@@ -1,0 +1,190 @@
+"""The torch-free core on its own: a random tiny model made by ssd_jax alone, saved, loaded and run
+through every method, the registries, and the inference CLI in a real process. CI also runs the
+``core`` tests in a venv without torch (``pip install -e ".[test]"``), which proves the light core."""
+
+import argparse
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ssd_jax import checkpoint, methods, variants
+from ssd_jax.checkpoint import save_checkpoint
+from ssd_jax.configs import VARIANTS, SSDConfig, config_from_dict
+from ssd_jax.model import fit_relative
+from ssd_jax.models.build import init_params
+from ssd_jax.models.conditional_decoder import conditional_decoder_from_vae
+from ssd_jax.params import inference_params
+from ssd_jax.pipeline import InputError, Pipeline, Sampling
+from ssd_jax.sizes import size_arg, sizes_arg
+
+pytestmark = pytest.mark.core
+ROOT = Path(__file__).resolve().parents[1]
+
+VAE = {"_class_name": "AutoencoderKL", "block_out_channels": [8, 16, 16], "layers_per_block": 1, "latent_channels": 4,
+       "down_block_types": ["DownEncoderBlock2D"] * 3, "up_block_types": ["UpDecoderBlock2D"] * 3, "norm_num_groups": 4}
+UNET = {"_class_name": "UNet2DConditionModel", "attention_head_dim": [2, 4], "block_out_channels": [16, 32],
+        "cross_attention_dim": 16, "layers_per_block": 1, "in_channels": 8, "out_channels": 4, "norm_num_groups": 4,
+        "down_block_types": ["CrossAttnDownBlock2D", "DownBlock2D"], "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D"],
+        "use_linear_projection": True}
+
+
+def tiny_model(seed: int = 0) -> tuple[dict, SSDConfig]:
+    """A random late-fusion model whose D_C is still D (as a fresh conversion), with random fusion
+    convs so that the condition matters."""
+    vae_cfg, unet_cfg = config_from_dict(VAE), config_from_dict(UNET)
+    vae, unet = init_params(vae_cfg, seed), init_params(unet_cfg, seed + 1)
+    dc = conditional_decoder_from_vae(vae, vae_cfg)
+    emb = np.random.default_rng(seed).normal(size=(2, 16)).astype(np.float32)
+    config = SSDConfig(vae_cfg, unet_cfg, prompt_tokens=2, prompt_padding="do_not_pad", model_family="marigold")
+    return inference_params(vae, unet, dc, emb), config
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    params, config = tiny_model()
+    return save_checkpoint(tmp_path_factory.mktemp("core") / "ckpt", params, config, decoder_is_vae=True)
+
+
+def sample(h=20, w=28, seed=0):
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    sparse = np.where(rng.uniform(size=(h, w)) < 0.1, rng.uniform(1, 9, (h, w)), 0).astype(np.float32)
+    return img, sparse
+
+
+def test_every_registered_method_runs_from_a_checkpoint_made_without_torch(ckpt):
+    img, sparse = sample()
+    valid = sparse > 0
+    for name in methods.names():
+        sampling = Sampling(2, 2, 3) if methods.get(name).multistep else None
+        pred = Pipeline.from_checkpoint(ckpt, processing_resolution=16, method=name, sampling=sampling).predict(img, sparse)
+        assert pred.depth.shape == sparse.shape and pred.relative.shape == sparse.shape, name
+        assert np.all(np.isfinite(pred.depth)) and np.abs(pred.relative).max() <= 1.0, name
+        if name in ("ssd", "e2e-ls", "marigold-ls"):  # least squares: the residual is orthogonal to (relative, 1) there
+            r = pred.depth[valid] - sparse[valid]
+            assert abs(np.dot(r, pred.relative[valid])) < 1e-3 * valid.sum() and abs(r.mean()) < 1e-3, name
+
+
+def test_the_registries_list_each_method_and_variant_once():
+    assert methods.names() == ("ssd", "e2e-ls", "marigold-ls", "marigold-optim", "marigold-dc")
+    assert [n for n in methods.names() if methods.get(n).differentiates] == ["marigold-dc"]
+    assert all(methods.get(n).summary for n in methods.names())
+    with pytest.raises(ValueError, match="method must be one of ssd, e2e-ls"):
+        methods.get("nope")
+    assert set(variants.REGISTRY) == set(VARIANTS) and variants.EARLY_FUSION == VARIANTS[1:]
+    assert variants.INTERPOLATED == ("frozen_vae_interpolated",)
+    assert variants.trained_groups("conditional_encoder") == ("unet", "conditional_encoder")
+    assert variants.frozen_groups("late_fusion") == ("vae_encoder", "text_embedding")
+    assert Sampling(ensemble=3).for_method("marigold-ls").ensembling == "marigold"
+    assert Sampling(ensemble=3).for_method("marigold-dc").ensembling == "points"
+    with pytest.raises(InputError, match="marigold-dc combines its members"):
+        Sampling(ensembling="marigold").for_method("marigold-dc")
+
+
+class ZeroCondition(methods.Method):
+    """A toy method, as a user would add one: Marigold-SSD with an empty condition (no points
+    given to D_C), the fit to the points as usual. One class, registered; nothing else changes."""
+
+    name = "ssd-zero-condition"
+    summary = "Marigold-SSD with no points in the condition, then least squares"
+
+    @classmethod
+    def config_problem(cls, config):
+        return None
+
+    def build(self):
+        model = self.model
+
+        def forward(params, rgb, sparse, valid, crop=None):
+            zeros = jnp.zeros(rgb.shape[:3])
+            rel = model.relative_depth(params, rgb, model.condition_from_points(zeros, zeros > 0))
+            return fit_relative(rel, sparse, valid, crop)
+
+        return [jax.jit(forward, static_argnames=("crop",))]
+
+    def arguments(self, inputs):
+        return inputs.rgb, jnp.asarray(inputs.sparse[None]), jnp.asarray(inputs.valid[None])
+
+
+def test_a_new_method_is_one_class_and_its_registration(ckpt):
+    methods.register(ZeroCondition)
+    try:
+        assert "ssd-zero-condition" in methods.names()
+        img, sparse = sample(seed=1)
+        toy = Pipeline.from_checkpoint(ckpt, processing_resolution=0, method="ssd-zero-condition")(img, sparse)
+        ssd = Pipeline.from_checkpoint(ckpt, processing_resolution=0)
+        # The same model with the points removed from the condition only: D_C's fusion convs are zero at
+        # init, so D_C is D and the condition cannot matter; with random fusion weights it must.
+        np.testing.assert_allclose(toy, ssd(img, sparse), atol=1e-5)
+        noisy = jax.tree_util.tree_map(np.asarray, ssd.params)
+        for k, v in noisy["conditional_decoder"].items():
+            if k.startswith("fusion."):
+                v["kernel"] = np.random.default_rng(0).normal(0, 0.3, v["kernel"].shape).astype(np.float32)
+        with_points = Pipeline(noisy, ssd.model.config, processing_resolution=0)(img, sparse)
+        without = Pipeline(noisy, ssd.model.config, processing_resolution=0, method="ssd-zero-condition")(img, sparse)
+        assert np.abs(with_points - without).max() > 1e-3
+        with pytest.raises(ValueError, match="registered twice"):
+            methods.register(ZeroCondition)
+    finally:
+        methods.REGISTRY.pop("ssd-zero-condition", None)
+
+
+def test_a_checkpoint_meta_is_read_once_per_load(ckpt, monkeypatch):
+    reads = []
+    original = checkpoint.read_json_object
+
+    def counting(path, *args, **kwargs):
+        reads.append(Path(path).name)
+        return original(path, *args, **kwargs)
+
+    monkeypatch.setattr(checkpoint, "read_json_object", counting)
+    Pipeline.from_checkpoint(ckpt, method="marigold-ls", sampling=Sampling(2))
+    assert reads == ["metadata"]
+
+
+def test_methods_refuse_what_they_cannot_run(ckpt, tmp_path):
+    params, config = tiny_model()
+    trained = save_checkpoint(tmp_path / "trained", params, config, decoder_is_vae=False)
+    for name in ("e2e-ls", "marigold-ls"):
+        with pytest.raises(checkpoint.CheckpointError, match=f"has no plain VAE decoder, so {name} cannot run"):
+            Pipeline.from_checkpoint(trained, method=name)
+    unrecorded = save_checkpoint(tmp_path / "old", params, dataclasses.replace(config, prompt_padding=None),
+                                 decoder_is_vae=True)
+    with pytest.raises(checkpoint.CheckpointError, match="recorded how the empty prompt was tokenised"):
+        Pipeline.from_checkpoint(unrecorded, method="marigold-dc")
+    early, early_config = variants.from_late_fusion(params, config, "frozen_vae_sparse")
+    with pytest.raises(ValueError, match="frozen_vae_sparse model .* runs as ssd"):
+        Pipeline(early, early_config, method="e2e-ls")
+
+
+def test_size_options_are_one_argparse_type(capsys):
+    p = argparse.ArgumentParser(prog="x")
+    p.add_argument("--size", type=size_arg(8), default="64x32")
+    p.add_argument("--sizes", type=sizes_arg())
+    assert p.parse_args([]).size == (32, 64) and p.parse_args(["--sizes", "3x2,5x4"]).sizes == [(2, 3), (4, 5)]
+    for bad, why in (("12x8", "must be a multiple of 8"), ("640", "is not WxH"), ("0x8", "must be positive")):
+        with pytest.raises(SystemExit) as e:
+            p.parse_args(["--size", bad])
+        assert e.value.code == 2
+        assert f"x: error: argument --size: size '{bad}' {why}" in capsys.readouterr().err
+
+
+@pytest.mark.cli
+def test_the_inference_cli_runs_in_a_real_process(ckpt, tmp_path):
+    img, sparse = sample()
+    from PIL import Image
+
+    Image.fromarray(img).save(tmp_path / "a.png")
+    np.save(tmp_path / "a.npy", sparse)
+    r = subprocess.run([sys.executable, "-m", "ssd_jax.infer", "--checkpoint", str(ckpt), "--image", str(tmp_path / "a.png"),
+                        "--sparse", str(tmp_path / "a.npy"), "--out", str(tmp_path / "d.npy"), "--processing-resolution", "16"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    expected = Pipeline.from_checkpoint(ckpt, processing_resolution=16)(img, sparse)
+    np.testing.assert_allclose(np.load(tmp_path / "d.npy"), expected, atol=1e-5)
