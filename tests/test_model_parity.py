@@ -19,7 +19,6 @@ from ssd_jax.models.build import build_module
 pytestmark = pytest.mark.parity
 
 TOL = 1e-4
-REPORT = {}
 
 
 def vae_outputs_torch(model, images):
@@ -54,8 +53,6 @@ def check_vae(config, tmp_path, sizes, name):
     got = vae_outputs_jax(tmp_path, images)
     for (h, w), (lat_j, dec_j), (lat_t, dec_t) in zip(sizes, got, ref):
         e_lat, e_dec = rel_err(lat_j, lat_t), rel_err(dec_j, dec_t)
-        REPORT[f"{name} {w}x{h} latent"] = e_lat
-        REPORT[f"{name} {w}x{h} decode"] = e_dec
         print(f"{name} {w}x{h}: latent rel err {e_lat:.2e}, decode rel err {e_dec:.2e}")
         assert e_lat <= TOL and e_dec <= TOL
 
@@ -85,7 +82,6 @@ def check_unet(config, tmp_path, sizes, name, batch=1):
     for (h, w), (s, t, c), r in zip(sizes, inputs, ref):
         got = np.asarray(fwd(params, s, t, c))
         err = rel_err(got, r)
-        REPORT[f"{name} latent {w}x{h}"] = err
         print(f"{name} latent {w}x{h}: rel err {err:.2e}")
         assert err <= TOL
 
@@ -113,9 +109,3 @@ def test_full_sd2_vae(tmp_path):
 def test_full_marigold_unet(tmp_path):
     # Latents of 64x64 and 64x96 images; 8x12 is not a multiple of 8 (upsample size forwarded).
     check_unet(rc.MARIGOLD_UNET, tmp_path, [(8, 8), (8, 12)], "Marigold UNet")
-
-
-def test_report():
-    """Print the measured parity errors (collected by the tests above) at the end."""
-    for k, v in REPORT.items():
-        print(f"PARITY {k}: {v:.3e}")

@@ -22,8 +22,6 @@ from ssd_jax.pipeline import Pipeline
 
 pytestmark = pytest.mark.parity
 
-REPORT = {}
-
 
 def inputs(sizes, seed=0, density=0.05):
     rng = np.random.default_rng(seed)
@@ -60,7 +58,6 @@ def check(folder, ckpt, sizes, name, bf16=False):
             depth, _rel, deg = fwd(params, jnp.asarray(rgb), jnp.asarray(sp), jnp.asarray(valid),
                                   jnp.asarray(sp), jnp.asarray(valid))
             err = float(np.abs(np.asarray(depth) - ref).max() / np.abs(ref).max())
-            REPORT[f"{name} {dtype} {w}x{h}"] = err
             print(f"{name} {dtype} {w}x{h}: max|depth err|/max depth = {err:.2e}")
             errs.append((dtype, err))
             assert not np.any(np.asarray(deg))
@@ -115,8 +112,3 @@ def test_full_pipeline_matches_torch(tmp_path):
     errs = check(tmp_path / "src", tmp_path / "ckpt", [(64, 96)], "full", bf16=True)
     assert max(e for d, e in errs if d == "float32") <= 1e-4
     assert max(e for d, e in errs if d == "bfloat16") <= 5e-2
-
-
-def test_report():
-    for k, v in REPORT.items():
-        print(f"PIPELINE PARITY {k}: {v:.3e}")

@@ -12,6 +12,8 @@ from jax import lax
 from ssd_jax.models.layers import ResnetBlock2D, conv
 from ssd_jax.ops import conv_dispatch, winograd
 
+pytestmark = pytest.mark.core
+
 
 def direct(x, k):
     return lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
@@ -31,13 +33,56 @@ def compiled_hlo(fn, *shapes) -> str:
     return jax.jit(fn).lower(*[jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]).compile().as_text()
 
 
-def entry_fusions(hlo: str) -> int:
-    return hlo[hlo.index("\nENTRY"):].count(" fusion(")
+# Reading the optimised HLO text: its computations, their instructions, the data flow between them.
+_NAME = r"%[\w.\-]+"
 
 
-def instructions(hlo: str) -> int:
-    """Instructions in all computations (what XLA:CPU rebuilds when it loads a cached executable)."""
-    return sum(" = " in line for line in hlo.splitlines()[1:])
+def _balanced(text: str, start: int) -> int:
+    """The index just past the parenthesis that closes the one at ``text[start]``."""
+    depth = 0
+    for i in range(start, len(text)):
+        depth += {"(": 1, ")": -1}.get(text[i], 0)
+        if depth == 0:
+            return i + 1
+    raise ValueError(f"unbalanced: {text}")
+
+
+def _instruction(line: str) -> dict:
+    """One HLO instruction line: its name, shape, opcode, operands (names), the computations it
+    calls (``calls``, ``to_apply``, ``body``, ``condition``), its ``body``, and a parameter's number or a
+    get-tuple-element's index."""
+    root, name, rest = re.match(rf"\s*(ROOT )?({_NAME}) = (.*)$", line).groups()
+    end = _balanced(rest, 0) if rest.startswith("(") else rest.index(" ")  # a tuple shape has spaces
+    shape, rest = rest[:end], rest[end:].lstrip()
+    opcode = re.match(r"[\w\-]+", rest).group(0)
+    close = _balanced(rest, len(opcode))
+    operands, attrs = rest[len(opcode):close], rest[close:].split(", metadata=")[0]
+    index, body = re.search(r"index=(\d+)", attrs), re.search(rf"body=({_NAME})", attrs)
+    return {"root": bool(root), "name": name, "shape": shape, "opcode": opcode,
+            "operands": re.findall(_NAME, operands),
+            "calls": re.findall(rf"(?:calls|to_apply|body|condition)=({_NAME})", attrs),
+            "body": body and body.group(1),
+            "number": int(operands.strip("()")) if opcode == "parameter" else None,
+            "index": int(index.group(1)) if index else None}
+
+
+def _computations(hlo: str) -> dict[str, list[dict]]:
+    """The optimised HLO's computations by name (``ENTRY`` for the entry), each its instructions."""
+    out, name = {}, None
+    for line in hlo.splitlines():
+        head = re.match(rf"(ENTRY )?({_NAME}) .*\{{$", line)
+        if head:
+            name = "ENTRY" if head.group(1) else head.group(2)
+            out[name] = []
+        elif line.startswith("}"):
+            name = None
+        elif name and " = " in line:
+            out[name].append(_instruction(line))
+    return out
+
+
+def _elements(shape: str) -> int:
+    return int(np.prod([int(d) for d in re.match(r"\w+\[([\d,]*)\]", shape).group(1).split(",") if d]))
 
 
 @pytest.mark.parametrize("m,bound", [(2, 5e-6), (4, 5e-5)])
@@ -166,72 +211,155 @@ def test_written_out_vjp_equals_autodiff(m):
         assert got.shape == want.shape and rel(got, want) < 1e-5
 
 
+def _fused_opcodes(comps: dict, inst: dict) -> set[str]:
+    """The opcodes ``inst`` runs: its own, or for a fusion those of the computations it fuses."""
+    if inst["opcode"] != "fusion":
+        return {inst["opcode"]}
+    return {op for called in inst["calls"] for i in comps[called] for op in _fused_opcodes(comps, i)}
+
+
+def _taps_left_apart(hlo: str) -> list[str]:
+    """The entry's instructions that sum taps (an add or a subtract, fused or not) without stacking
+    them in the same kernel (no concatenate): each leaves a tap of a transform pass in memory."""
+    comps = _computations(hlo)
+    return [i["name"] for i in comps["ENTRY"]
+            if {"add", "subtract"} & _fused_opcodes(comps, i) and "concatenate" not in _fused_opcodes(comps, i)]
+
+
+def _f4_with_a_sum_per_kernel_tap(x, k):
+    """The F4 conv with its kernel transform written as one unrolled sum per output tap,
+    ``(G k G^T)[p, q] = sum_ij G[p, i] G[q, j] k[i, j]``, the 36 stacked: XLA:CPU computes each tap
+    in a fusion of its own and stacks them in another."""
+    g = winograd._MATRICES[4][1]
+    taps = [k[i, j] for i in range(3) for j in range(3)]
+    transformed = jnp.stack([winograd._combine(np.outer(g[p], g[q]).ravel(), taps) for p in range(6) for q in range(6)])
+    return winograd._winograd_from_transformed(x, transformed, 4)
+
+
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's fusion decisions")
-def test_each_transform_pass_is_one_fusion_on_cpu():
-    """An F4 conv compiles to a handful of fusions (two per transform, the tile slices inside the
-    first pass) and a small HLO. One fusion per output tap, as an unrolled sum per tap gave (91
-    forward, 142 with the backward), made the HLO 6x larger and the conv 20-30% slower on XLA:CPU;
-    the HLO's size is what loading the executable from the persistent cache costs (the code of
-    a0e7799, before the shared sums and the transposed output: 11 / 23 fusions, 439 / 745
-    instructions)."""
+def test_each_transform_pass_is_summed_and_stacked_in_one_kernel_on_cpu():
+    """Each 1-D pass of the F4 conv's transforms, forward and backward, is computed whole in one
+    kernel: wherever XLA:CPU sums a pass's taps it also stacks them, so no tap is written to memory
+    on its own. One fusion per output tap made the HLO several times larger (what loading the
+    executable from the persistent cache costs) and the conv slower. The negative control, a
+    kernel transform summed tap by tap, must be caught."""
     shapes = ((1, 64, 64, 64), (3, 3, 64, 64))
-    forward = compiled_hlo(winograd.winograd_conv3x3_f4, *shapes)
-    assert entry_fusions(forward) <= 9 and instructions(forward) <= 300
+    assert _taps_left_apart(compiled_hlo(winograd.winograd_conv3x3_f4, *shapes)) == []
+
     def loss(x, k):
         return jnp.sum(jnp.square(winograd.winograd_conv3x3_f4(x, k)))
-    both = compiled_hlo(jax.grad(loss, (0, 1)), *shapes)
-    assert entry_fusions(both) <= 21 and instructions(both) <= 700  # F4's backward: 16 untiling phases (658)
+
+    assert _taps_left_apart(compiled_hlo(jax.grad(loss, (0, 1)), *shapes)) == []
+    assert _taps_left_apart(compiled_hlo(_f4_with_a_sum_per_kernel_tap, *shapes))  # the negative control
 
 
-def _computations(hlo: str) -> dict[str, list[str]]:
-    """The optimised HLO's computations by name (``ENTRY`` for the entry), each a list of its lines."""
-    out, name = {}, None
-    for line in hlo.splitlines():
-        head = re.match(r"(ENTRY )?(%[\w.\-]+) .*\{$", line)
-        if head:
-            name = "ENTRY" if head.group(1) else head.group(2)
-            out[name] = []
-        elif line.startswith("}"):
-            name = None
-        elif name:
-            out[name].append(line)
-    return out
+# Ops that only move, relayout, slice, broadcast or stack data; every other op computes.
+_MOVES = frozenset({"parameter", "constant", "iota", "get-tuple-element", "tuple", "opt-barrier", "bitcast",
+                    "copy", "reshape", "transpose", "slice", "broadcast", "concatenate"})
 
 
-def _transforms_in_loop_and_before(hlo: str) -> tuple[int, int]:
-    """Instructions computing a Winograd kernel transform (its named scope; sums, products, stacks,
-    fusions; a free bitcast of a transform made before the loop is not one) in the while loops'
-    bodies and every computation they call, fused or not, and fusions of it in the entry."""
+def _join(values) -> tuple[frozenset, bool]:
+    """A value's ``(sources, computed)``: the entry parameters (or loop-varying state) it derives
+    from, and whether any op on the way computed; a tuple's, joined over its elements."""
+    sources, computed = frozenset(), False
+    for v in values:
+        s, c = _join(v) if isinstance(v, list) else v
+        sources, computed = sources | s, computed or c
+    return sources, computed
+
+
+def _weights_alone_work(hlo: str, weight_shape: str) -> tuple[set, list, list]:
+    """Data flow from the entry's parameters of ``weight_shape`` (e.g. ``f32[3,3,64,64]``), the
+    weights: ``(weights, in_loop, carried)``. ``in_loop``: ``(instruction, sources)`` for every op
+    inside a while loop (its body, and what the body calls and fuses, at any depth) that computes
+    from the weights alone, i.e. loop-invariant work on them; nothing else is counted. ``carried``:
+    ``(sources, computed, elements)`` of each value the entry's loops take in."""
     comps = _computations(hlo)
-    scope = "winograd_kernel_transform"
-    seen, todo = set(), re.findall(r"body=(%[\w.\-]+)", hlo)
-    assert todo, "no while loop"
-    while todo:
-        name = todo.pop()
-        if name not in seen:
-            seen.add(name)
-            todo += [c for line in comps[name] for c in re.findall(r"(?:calls|to_apply|body|condition)=(%[\w.\-]+)", line)]
-    computing = re.compile(r" (add|subtract|multiply|concatenate|fusion)\(")
-    in_loop = sum(scope in line and bool(computing.search(line)) for name in seen for line in comps[name])
-    before = sum(" fusion(" in line and scope in line for line in comps["ENTRY"])
-    return in_loop, before
+    entry = comps["ENTRY"]
+    weights = {i["name"] for i in entry if i["opcode"] == "parameter" and i["shape"].startswith(weight_shape + "{")}
+    in_loop, carried = [], []
+
+    def run(name, args, depth):
+        values = {}
+        for inst in comps[name]:
+            op, ops = inst["opcode"], [values[o] for o in inst["operands"]]
+            if op == "parameter":
+                v = args[inst["number"]]
+            elif op == "tuple":
+                v = ops
+            elif op == "get-tuple-element":
+                v = ops[0][inst["index"]] if isinstance(ops[0], list) else ops[0]
+            elif op in ("opt-barrier", "bitcast", "copy"):
+                v = ops[0]
+            elif op in ("fusion", "call"):
+                v = run(inst["calls"][0], ops, depth)
+            elif op == "while":
+                v = loop(inst, ops[0], depth)
+            else:
+                sources, computed = _join(ops)
+                computes = op not in _MOVES
+                if computes and depth and sources and sources <= weights:
+                    in_loop.append((f"{name}/{inst['name']}", sources))
+                v = (sources, computed or computes)
+            values[inst["name"]] = v
+        return values[next(i["name"] for i in comps[name] if i["root"])]
+
+    def loop(inst, init, depth):
+        body = {i["name"]: i for i in comps[inst["body"]]}
+        root = next(i for i in body.values() if i["root"])
+        state = next(i["name"] for i in body.values() if i["opcode"] == "parameter")
+
+        def goes_round_unchanged(k):
+            src = body.get(root["operands"][k]) if root["opcode"] == "tuple" else None
+            return bool(src) and src["opcode"] == "get-tuple-element" and src["operands"] == [state] and src["index"] == k
+
+        def varying(v, k):
+            sources, computed = _join([v])
+            return sources | {f"{inst['name']}[{k}]"}, computed
+
+        if not isinstance(init, list):
+            init = [init]
+        inside = [v if goes_round_unchanged(k) else varying(v, k) for k, v in enumerate(init)]
+        if depth == 0:
+            shapes = re.findall(r"\w+\[[\d,]*\]", inst["shape"])
+            carried.extend((*_join([v]), _elements(s)) for v, s in zip(init, shapes))
+        run(inst["body"], [inside], depth + 1)
+        return inside
+
+    run("ENTRY", [(frozenset({i["name"]}), False) for i in sorted(
+        (i for i in entry if i["opcode"] == "parameter"), key=lambda i: i["number"])], 0)
+    return weights, in_loop, carried
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="XLA:CPU's loop-invariant code motion")
 def test_kernel_transforms_are_computed_once_before_a_loop_over_fixed_weights():
     """Marigold-DC's guided loop back-propagates through fixed weights at every step: a block's
     F4 kernel transforms depend on the weights alone, so XLA computes them before the loop, for
-    the forward and the backward (which keeps the forward's), and none inside it."""
-    x = jnp.asarray(np.random.default_rng(6).standard_normal((1, 16, 16, 64)), jnp.float32)
+    the forward and the backward (which keeps the forward's), and none inside it.
+
+    Read from the optimised HLO's data flow, not its fusions: nothing inside the loop computes
+    from the kernels alone, and the loop takes in each kernel's transform, ``[36, Cin, Cout]``,
+    computed before it. The negative control, the same block rematerialised (its backward
+    recomputes the transforms behind an optimisation barrier at every step), must be caught."""
+    x = jax.ShapeDtypeStruct((1, 16, 16, 64), jnp.float32)
     block = ResnetBlock2D(64, 8, 1e-6, conv_algorithm="winograd4")
-    params = block.init(jax.random.PRNGKey(0), x)
+    params = jax.eval_shape(block.init, jax.random.PRNGKey(0), x)
 
-    def steps(p, x0):
-        grad = jax.grad(lambda x: jnp.sum(jnp.square(block.apply(p, x))))
-        return lax.fori_loop(0, 3, lambda i, x: x - 1e-3 * grad(x), x0)
+    def weights_alone_work(apply):
+        def steps(p, x0, n):  # a traced step count: a while loop, which XLA cannot unroll
+            grad = jax.grad(lambda x: jnp.sum(jnp.square(apply(p, x))))
+            return lax.fori_loop(0, n, lambda i, x: x - 1e-3 * grad(x), x0)
 
-    in_loop, before = _transforms_in_loop_and_before(jax.jit(steps).lower(params, x).compile().as_text())
-    assert in_loop == 0 and before >= 2, (in_loop, before)  # conv1's and conv2's
+        hlo = jax.jit(steps).lower(params, x, jax.ShapeDtypeStruct((), jnp.int32)).compile().as_text()
+        return _weights_alone_work(hlo, "f32[3,3,64,64]")
+
+    kernels, in_loop, carried = weights_alone_work(block.apply)
+    assert len(kernels) == 2 and in_loop == [], in_loop  # conv1's and conv2's kernels
+    for kernel in kernels:
+        assert any(sources == {kernel} and computed and elements == 36 * 64 * 64
+                   for sources, computed, elements in carried), (kernel, carried)
+    _, recomputed, _ = weights_alone_work(jax.checkpoint(block.apply))
+    assert set().union(*(sources for _, sources in recomputed)) == kernels, recomputed
 
 
 def test_pointwise_conv_is_a_matmul_with_the_direct_gradient():
