@@ -202,17 +202,16 @@ def _winograd_vjp_transformed(x: jax.Array, transformed: jax.Array, dy: jax.Arra
 
 def winograd_conv3x3_f4(x: jax.Array, kernel: jax.Array) -> jax.Array:
     """F(4x4, 3x3) with its backward written out (``winograd_conv3x3_vjp``'s steps, m = 4): the
-    same gradient as autodiff of these transforms, ~10% faster through XLA:CPU (see ``_untile``).
+    same gradient as autodiff of these transforms, faster through XLA:CPU (see ``_untile``).
 
     The transformed kernel ``G k G^T`` is computed outside the conv and is what its backward keeps
     (not ``k``), so the backward does not transform the kernel again. It depends on the weights
     alone: in a loop over fixed weights (Marigold-DC's guided steps) XLA computes it once, before
     the loop, unless a rematerialised block recomputes it (docs/baselines.md).
 
-    With XLA's default YNNPACK fusions, which every back-propagating entry point runs with
-    (``ssd_jax.runtime.xla_cpu_flags``), F4's backward is the faster one: D's forward + backward at
-    a 24x32 latent took 5.2 s against 6.0 s with F2's (4.5 against 5.2 s without remat). Under the
-    YNN flags (XLA's own dots) F4's ran ~2x slower than F2's.
+    F4's own backward rather than one through F2's transforms: with XLA's default YNNPACK fusions,
+    which every back-propagating entry point runs with (``ssd_jax.runtime.xla_cpu_flags``), it is
+    the faster of the two (figures and how they were measured: docs/performance.md).
     """
     return _f4_transformed(x, _kernel_transform_f4(kernel))
 
