@@ -87,6 +87,7 @@ def open_run(req: EvalRequest) -> Run:
         resolution, processing_hw = req.processing_resolution, None
     label = req.method
     if req.sampling:
+        from ssd_jax import methods as registry
         from ssd_jax.pipeline import InputError, Sampling
 
         try:
@@ -94,7 +95,8 @@ def open_run(req: EvalRequest) -> Run:
         except InputError as e:
             raise EvalError(f"--{e}") from None
         label += f"({sampling.steps} steps, E={sampling.ensemble}, seed {sampling.seed}"
-        label += f", {sampling.ensembling} ensembling)" if sampling.ensemble > 1 and req.method != "marigold-dc" else ")"
+        chooses = len(registry.get(req.method).ensemblings) > 1  # Marigold-DC has one way to combine members
+        label += f", {sampling.ensembling} ensembling)" if sampling.ensemble > 1 and chooses else ")"
     model = checkpoint_config(req.checkpoint) if req.checkpoint and req.method != "interpolation" else None
     if model is not None and req.dtype != "float32":
         label += f" {req.dtype}"

@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="; ".join(f"{name}: {methods.get(name).summary}" for name in methods.names())
                          + "; interpolation: barycentric, no checkpoint (default: %(default)s; e2e-ls needs a freshly "
                            "converted Marigold-E2E checkpoint, the marigold-* methods a converted Marigold one)")
-    ap.add_argument("--steps", type=int, default=methods.base.DEFAULT_STEPS, help="marigold-*: DDIM steps (default: %(default)s)")
+    ap.add_argument("--steps", type=int, default=methods.DEFAULT_STEPS, help="marigold-*: DDIM steps (default: %(default)s)")
     ap.add_argument("--ensemble", type=int, default=1,
                     help="marigold-*: ensemble members (default: %(default)s; the paper's Marigold + LS/optim rows: 10)")
     ap.add_argument("--ensembling", choices=methods.ENSEMBLINGS,
@@ -90,7 +90,8 @@ def main(argv=None) -> int:
         ap.error(f"--method {args.method} needs --checkpoint")
     if args.limit is not None and args.limit < 1:
         ap.error(f"--limit takes a number of images >= 1, got {args.limit} (leave it out for all)")
-    sampling = (args.steps, args.ensemble, args.seed, args.ensembling) if args.method.startswith("marigold-") else None
+    multistep = args.method in methods.names() and methods.get(args.method).multistep
+    sampling = (args.steps, args.ensemble, args.seed, args.ensembling) if multistep else None
     req = EvalRequest(args.data, args.out, args.method, args.checkpoint, args.processing_resolution,
                       tuple(parse_points(args.num_points)), args.limit, args.dtype, args.name, not args.no_progress,
                       sampling)

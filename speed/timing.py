@@ -45,7 +45,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ssd_jax import methods
+from ssd_jax.methods import differentiates as method_differentiates
 from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
 from ssd_jax.sizes import size_arg, sizes_arg
 
@@ -536,6 +536,6 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 
 if __name__ == "__main__":
     known = build_parser().parse_known_args()[0]
-    differentiates = known.train or any(methods.differentiates(m) for m in known.methods.split(","))
-    cpu_process.reexec_with_cpu_settings(differentiates)
+    differentiates = known.train or any(method_differentiates(m) for m in known.methods.split(","))
+    cpu_process.reexec_with_cpu_settings(differentiates=differentiates)
     sys.exit(main())

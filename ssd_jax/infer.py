@@ -131,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="; ".join(f"{name}: {methods.get(name).summary}" for name in methods.names())
                         + " (default: %(default)s; e2e-ls needs a freshly converted Marigold-E2E checkpoint, the "
                           "marigold-* methods a converted Marigold one)")
-    p.add_argument("--steps", type=int, default=methods.base.DEFAULT_STEPS,
+    p.add_argument("--steps", type=int, default=methods.DEFAULT_STEPS,
                    help="marigold-*: DDIM steps (default: %(default)s, the papers')")
     p.add_argument("--ensemble", type=int, default=1, help="marigold-*: ensemble members (default: %(default)s)")
     p.add_argument("--ensembling", choices=methods.ENSEMBLINGS,

@@ -28,7 +28,7 @@ from .models.unet import UNet2DConditionModel
 from .models.vae import AutoencoderKL
 from .ops import conv_dispatch
 from .params import plain_vae_decoder_params
-from .variants import LATE_FUSION, get
+from .variants import LATE_FUSION, condition_encoder_group, get
 
 
 def predicted_x0(model_output, x_t, alpha_bar: float, prediction_type: str):
@@ -62,7 +62,7 @@ class SSDModel:
         self.decoder = ConditionalDecoder(config.vae, self.dtype, remat, config.condition_mask, conv_algorithm=conv)
         self.alpha_bar = config.scheduler.alpha_bar(config.timestep)
         self.scaling = config.vae.scaling_factor
-        self.variant = get(config.variant)  # how C enters: ssd_jax.variants
+        self.variant = get(config.variant)  # a ssd_jax.variants.Variant (how C enters); str() is its name
         self.late_fusion = config.variant == LATE_FUSION
         self.interpolates = self.variant.pre_completes  # C pre-completed on the host (see predict)
         self.remat = remat
@@ -80,7 +80,7 @@ class SSDModel:
     def condition_latent(self, params: Mapping, cond: jax.Array) -> jax.Array:
         """Early fusion: condition image ``[B, H, W, 3]`` -> scaled latent ``[B, H/8, W/8, 4]`` by
         the frozen E or the trainable conditional encoder."""
-        group = self.variant.condition_group
+        group = condition_encoder_group(self.variant.name)
         return self.vae.apply({"params": params[group]}, cond, method=AutoencoderKL.encode) * self.scaling
 
     def encode_rgb(self, params: Mapping, rgb: jax.Array) -> jax.Array:

@@ -156,7 +156,7 @@ class Prediction:
     scale_shift_degenerate: bool
 
 
-__all__ = ["DEFAULT_PROCESSING_RESOLUTION", "InputError", "Pipeline", "Prediction", "Sampling", "prepare_image",
+__all__ = ["DEFAULT_PROCESSING_RESOLUTION", "InputError", "Pipeline", "Prediction", "Sampling", "padded", "prepare_image",
            "prepare_sparse", "processing_size", "resize_and_pad", "sparse_to_grid"]
 
 
@@ -254,6 +254,8 @@ class Pipeline:
 
     def initial_noise(self, padded_size: tuple[int, int]) -> jax.Array:
         """A multi-step method's members' x_T ``[1, E, h, w, C]`` for a padded processing size."""
+        if not self.runner.multistep:
+            raise ValueError(f"{self.method} samples no noise: its single step starts from x_T = 0")
         return self.runner.initial_noise(padded_size)
 
     def _check_input_fits(self, psize: tuple[int, int], size: tuple[int, int]) -> None:

@@ -4,10 +4,10 @@ import sys
 from pathlib import Path
 
 # The suite compiles far more than it runs, so its XLA skips LLVM's optimisation of the code it
-# generates for fusions (dots and convolutions are library calls, untouched): ~25% less time for
-# the tiny models' tests (a train.run test 130 -> 87 s, the tiny pipeline's parity 53 -> 39 s), the
-# same results within float rounding. Set before JAX starts its backend; the commands the tests run
-# inherit it. XLA_FLAGS=--xla_backend_optimization_level=N of your own is kept.
+# generates for fusions (dots and convolutions are library calls, untouched): the tiny models'
+# tests take about a quarter less time, with the same results within float rounding. Set before
+# JAX starts its backend; the commands the tests run inherit it.
+# XLA_FLAGS=--xla_backend_optimization_level=N of your own is kept.
 _OPT = "--xla_backend_optimization_level"
 if _OPT not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_OPT}=0".strip()

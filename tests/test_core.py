@@ -34,12 +34,16 @@ UNET = {"_class_name": "UNet2DConditionModel", "attention_head_dim": [2, 4], "bl
         "use_linear_projection": True}
 
 
-def tiny_model(seed: int = 0) -> tuple[dict, SSDConfig]:
-    """A random late-fusion model whose D_C is still D (as a fresh conversion), with random fusion
-    convs so that the condition matters."""
+def tiny_model(seed: int = 0, fusion: float = 0.3) -> tuple[dict, SSDConfig]:
+    """A random late-fusion model whose D_C decoder is D (as a fresh conversion); its fusion convs
+    random with this scale (0: as initialised, D_C equals D), so that the condition matters."""
     vae_cfg, unet_cfg = config_from_dict(VAE), config_from_dict(UNET)
     vae, unet = init_params(vae_cfg, seed), init_params(unet_cfg, seed + 1)
     dc = conditional_decoder_from_vae(vae, vae_cfg)
+    rng = np.random.default_rng(seed + 2)
+    for name, conv in dc.items():
+        if name.startswith("fusion."):
+            conv["kernel"] = (rng.normal(size=conv["kernel"].shape) * fusion).astype(np.float32)
     emb = np.random.default_rng(seed).normal(size=(2, 16)).astype(np.float32)
     config = SSDConfig(vae_cfg, unet_cfg, prompt_tokens=2, prompt_padding="do_not_pad", model_family="marigold")
     return inference_params(vae, unet, dc, emb), config
@@ -61,14 +65,19 @@ def sample(h=20, w=28, seed=0):
 def test_every_registered_method_runs_from_a_checkpoint_made_without_torch(ckpt):
     img, sparse = sample()
     valid = sparse > 0
+    preds = {}
     for name in methods.names():
         sampling = Sampling(2, 2, 3) if methods.get(name).multistep else None
         pred = Pipeline.from_checkpoint(ckpt, processing_resolution=16, method=name, sampling=sampling).predict(img, sparse)
         assert pred.depth.shape == sparse.shape and pred.relative.shape == sparse.shape, name
-        assert np.all(np.isfinite(pred.depth)) and np.abs(pred.relative).max() <= 1.0, name
+        assert np.all(np.isfinite(pred.depth)) and not pred.scale_shift_degenerate, name
+        assert np.ptp(pred.relative[valid]) > 1e-3, name  # not a constant map, whose fit would hold trivially
         if name in ("ssd", "e2e-ls", "marigold-ls"):  # least squares: the residual is orthogonal to (relative, 1) there
             r = pred.depth[valid] - sparse[valid]
             assert abs(np.dot(r, pred.relative[valid])) < 1e-3 * valid.sum() and abs(r.mean()) < 1e-3, name
+        preds[name] = pred.depth
+    for a, b in (("ssd", "e2e-ls"), ("marigold-ls", "marigold-optim"), ("marigold-ls", "marigold-dc")):
+        assert np.abs(preds[a] - preds[b]).max() > 1e-3, (a, b)  # each runs its own computation
 
 
 def test_the_registries_list_each_method_and_variant_once():
@@ -77,7 +86,8 @@ def test_the_registries_list_each_method_and_variant_once():
     assert all(methods.get(n).summary for n in methods.names())
     with pytest.raises(ValueError, match="method must be one of ssd, e2e-ls"):
         methods.get("nope")
-    assert set(variants.REGISTRY) == set(VARIANTS) and variants.EARLY_FUSION == VARIANTS[1:]
+    assert set(variants.REGISTRY) == set(VARIANTS)
+    assert variants.EARLY_FUSION == ("frozen_vae_sparse", "frozen_vae_interpolated", "conditional_encoder")
     assert variants.INTERPOLATED == ("frozen_vae_interpolated",)
     assert variants.trained_groups("conditional_encoder") == ("unet", "conditional_encoder")
     assert variants.frozen_groups("late_fusion") == ("vae_encoder", "text_embedding")
@@ -93,10 +103,6 @@ class ZeroCondition(methods.Method):
 
     name = "ssd-zero-condition"
     summary = "Marigold-SSD with no points in the condition, then least squares"
-
-    @classmethod
-    def config_problem(cls, config):
-        return None
 
     def build(self):
         model = self.model
@@ -117,18 +123,14 @@ def test_a_new_method_is_one_class_and_its_registration(ckpt):
     try:
         assert "ssd-zero-condition" in methods.names()
         img, sparse = sample(seed=1)
+        # From a checkpoint, through the base class's checks: with the model's random fusion convs
+        # the points in the condition matter, so the toy differs from ssd.
         toy = Pipeline.from_checkpoint(ckpt, processing_resolution=0, method="ssd-zero-condition")(img, sparse)
-        ssd = Pipeline.from_checkpoint(ckpt, processing_resolution=0)
-        # The same model with the points removed from the condition only: D_C's fusion convs are zero at
-        # init, so D_C is D and the condition cannot matter; with random fusion weights it must.
-        np.testing.assert_allclose(toy, ssd(img, sparse), atol=1e-5)
-        noisy = jax.tree_util.tree_map(np.asarray, ssd.params)
-        for k, v in noisy["conditional_decoder"].items():
-            if k.startswith("fusion."):
-                v["kernel"] = np.random.default_rng(0).normal(0, 0.3, v["kernel"].shape).astype(np.float32)
-        with_points = Pipeline(noisy, ssd.model.config, processing_resolution=0)(img, sparse)
-        without = Pipeline(noisy, ssd.model.config, processing_resolution=0, method="ssd-zero-condition")(img, sparse)
-        assert np.abs(with_points - without).max() > 1e-3
+        assert np.abs(toy - Pipeline.from_checkpoint(ckpt, processing_resolution=0)(img, sparse)).max() > 1e-3
+        # With the fusion convs zero (as initialised) D_C is D and the condition cannot matter: the same.
+        params, config = tiny_model(fusion=0.0)
+        without = Pipeline(params, config, processing_resolution=0, method="ssd-zero-condition")(img, sparse)
+        np.testing.assert_allclose(without, Pipeline(params, config, processing_resolution=0)(img, sparse), atol=1e-5)
         with pytest.raises(ValueError, match="registered twice"):
             methods.register(ZeroCondition)
     finally:
@@ -136,16 +138,24 @@ def test_a_new_method_is_one_class_and_its_registration(ckpt):
 
 
 def test_a_checkpoint_meta_is_read_once_per_load(ckpt, monkeypatch):
+    """Counted where any Python code reads a file: ``Path.read_text`` / ``read_bytes`` and ``open``."""
+    import builtins
+    import pathlib
+
     reads = []
-    original = checkpoint.read_json_object
+    meta = ckpt / "meta" / "metadata"
 
-    def counting(path, *args, **kwargs):
-        reads.append(Path(path).name)
-        return original(path, *args, **kwargs)
+    def counting(original):
+        def read(path, *args, **kwargs):
+            if isinstance(path, (str, Path)) and Path(path).resolve() == meta.resolve():
+                reads.append(original.__name__)
+            return original(path, *args, **kwargs)
+        return read
 
-    monkeypatch.setattr(checkpoint, "read_json_object", counting)
+    for owner, name in ((pathlib.Path, "read_text"), (pathlib.Path, "read_bytes"), (builtins, "open")):
+        monkeypatch.setattr(owner, name, counting(getattr(owner, name)))
     Pipeline.from_checkpoint(ckpt, method="marigold-ls", sampling=Sampling(2))
-    assert reads == ["metadata"]
+    assert len(reads) == 1, reads
 
 
 def test_methods_refuse_what_they_cannot_run(ckpt, tmp_path):

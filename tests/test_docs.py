@@ -46,7 +46,7 @@ def diary_hits(text: str, name: str) -> list[str]:
 
 
 def _docs() -> list[Path]:
-    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    return [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 
 def test_docs_hold_no_diary_phrases():

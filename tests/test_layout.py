@@ -5,10 +5,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
-pytestmark = pytest.mark.core
-
 ROOT = Path(__file__).resolve().parents[1]
 # Inside ssd_jax, a module may import only from its own part or from parts of a lower rank.
 RANK = {"runtime": 0, "configs": 1, "sizes": 1, "ops": 1, "depth": 1, "synthetic": 1, "sampling": 2, "models": 2, "variants": 2,
@@ -41,7 +37,7 @@ def test_ssd_jax_imports_no_torch_and_nothing_above_it():
     for path in sorted((ROOT / "ssd_jax").rglob("*.py")):
         top = {m.split(".")[0] for m in imports(path)}
         bad += [f"{path.relative_to(ROOT)} imports {t}" for t in
-                sorted(top & {"torch", "diffusers", "transformers", "convert", "train", "eval", "tests"})]
+                sorted(top & {"torch", "diffusers", "transformers", "convert", "train", "eval", "speed", "tests"})]
     assert not bad, bad
 
 
@@ -100,6 +96,6 @@ def test_the_core_tests_import_only_the_core():
     outside = {"torch", "diffusers", "transformers", "grain", "h5py", "tensorboardX", "tqdm", "helpers",
                *(set(MAY_IMPORT) - {"ssd_jax"})}
     core = [p for p in sorted((ROOT / "tests").glob("test_*.py")) if "pytestmark = pytest.mark.core" in p.read_text()]
-    assert {p.name for p in core} >= {"test_core.py", "test_layout.py"}
+    assert {p.name for p in core} >= {"test_core.py", "test_docs.py"}
     bad = [f"{p.name} imports {m}" for p in core for m in sorted(imports(p)) if m.split(".")[0] in outside]
     assert not bad, bad

@@ -15,8 +15,8 @@ tests; the CLIs list ``names()``.
 # isort: off
 from . import ssd, e2e_ls, marigold_ls, marigold_optim, marigold_dc  # noqa: F401  (registration, listed in this order)
 # isort: on
-from .base import ENSEMBLINGS, REGISTRY, Inputs, Method, Sampling, differentiates, get, names, register
+from .base import DEFAULT_STEPS, ENSEMBLINGS, REGISTRY, Inputs, Method, Sampling, differentiates, get, names, register
 from .multistep import MultiStep
 
-__all__ = ["ENSEMBLINGS", "REGISTRY", "Inputs", "Method", "MultiStep", "Sampling", "differentiates", "get", "names",
-           "register"]
+__all__ = ["DEFAULT_STEPS", "ENSEMBLINGS", "REGISTRY", "Inputs", "Method", "MultiStep", "Sampling", "differentiates",
+           "get", "names", "register"]

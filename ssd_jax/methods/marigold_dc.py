@@ -22,6 +22,7 @@ class MarigoldDC(MultiStep):
     summary = "Marigold-DC: DDIM steps guided by the points (latent, scale and shift optimised at each)"
     differentiates = True
     timestep_spacing = "trailing"  # DDIMScheduler.from_config(..., timestep_spacing="trailing") in its code
+    ensemblings = ("points",)  # the median of the members' metric maps
 
     @classmethod
     def settings(cls, sampling):

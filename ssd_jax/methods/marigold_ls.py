@@ -23,7 +23,7 @@ from .multistep import MultiStep
 @register
 class MarigoldLS(MultiStep):
     name = "marigold-ls"
-    summary = "Marigold + LS: 50 DDIM steps of Marigold, the members ensembled, least squares"
+    summary = "Marigold + LS: Marigold's DDIM sampling, the members ensembled, then least squares"
     fit = "ls"  # ssd_jax.marigold.fit_to_points
 
     @classmethod

@@ -12,7 +12,7 @@ import jax
 from .. import marigold
 from ..checkpoint import CheckpointError
 from ..configs import SAMPLING_OPTIONS
-from .base import Method
+from .base import ENSEMBLINGS, Method
 
 log = logging.getLogger(__name__)
 
@@ -23,6 +23,7 @@ class MultiStep(Method):
     multistep = True
     plain_decoder_from = "Marigold"
     timestep_spacing: str | None = None  # None: the checkpoint's scheduler's
+    ensemblings: tuple[str, ...] = ENSEMBLINGS  # the ways it can combine its members (Sampling.ensembling)
 
     @classmethod
     def config_problem(cls, config):

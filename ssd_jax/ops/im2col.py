@@ -1,10 +1,9 @@
 """Convolution as one matmul over the kernel's shifted copies of the input (im2col), for XLA on CPU.
 
 XLA:CPU's convolution is slow on small maps with many channels, where the work is mostly reading
-the kernel: a 3x3 conv at 2x2 px x 1280 channels took 123 ms forward (275 ms with its gradients),
-one matmul over the 9 shifted copies 3.1 ms (80 ms); at 4x4 x 1280: 28 -> 6.6 ms (105 -> 29 ms);
-at 16x16 x 320 the two are even forward (8.0 / 7.1 ms) and the matmul's gradients are faster
-(30 -> 20 ms). The copies cost ``kh * kw`` times the input's memory, which is small on such maps.
+the kernel; one matmul over the ``kh * kw`` shifted copies is many times faster there, forward and
+backward (figures and their command: ``docs/performance.md``). The copies cost ``kh * kw`` times
+the input's memory, which is small on such maps.
 The UNet's deeper levels are such maps (at 128x128 px: 16x16 to 2x2 latents); ``ssd_jax.ops.conv_dispatch``'s
 dispatch sends them here (``auto`` on CPU).
 """

@@ -14,7 +14,7 @@ import sys
 from . import host_malloc, xla_cpu_flags
 
 
-def cpu_environment(environ: dict, differentiates: bool = False) -> tuple[dict, list[str]]:
+def cpu_environment(environ: dict, *, differentiates: bool = False) -> tuple[dict, list[str]]:
     """``environ`` with the CPU settings it lacks (the YNNPACK flags only where the process does not
     ``differentiate``: ``xla_cpu_flags``), and one line per setting added (empty where nothing changes)."""
     on_cpu = host_malloc.jax_runs_on_cpu(environ)
@@ -38,14 +38,14 @@ def _jax_backend_started() -> bool:
     return bool(getattr(bridge, "_backends", None))
 
 
-def reexec_with_cpu_settings(differentiates: bool = False) -> None:
+def reexec_with_cpu_settings(*, differentiates: bool = False) -> None:
     """At a command-line entry point's start (``if __name__ == "__main__"``, never in a library
     call): apply the missing CPU settings. ``XLA_FLAGS`` alone is set in this process (JAX has not
     started its backend yet); the kept heap needs a re-run of this same command line, which then
     gets both. ``differentiates``: the process runs backward passes (training, Marigold-DC), which
     the YNNPACK flags slow down (``xla_cpu_flags``), so it keeps XLA's. Before a re-run
     stdout/stderr are flushed; open files, the working directory and the arguments carry over."""
-    env, added = cpu_environment(dict(os.environ), differentiates)
+    env, added = cpu_environment(dict(os.environ), differentiates=differentiates)
     if not added:
         return
     if env.get("GLIBC_TUNABLES") == os.environ.get("GLIBC_TUNABLES") and not _jax_backend_started():

@@ -35,10 +35,10 @@ def clip_by_global_norm(max_norm: float, eps: float = 1e-6) -> optax.GradientTra
     """All gradients times ``min(1, max_norm / (norm + eps))``, ``norm`` their global L2 norm: the
     rule of torch's ``clip_grad_norm_``. ``optax.clip_by_global_norm`` divides every leaf by the
     norm, a division that XLA does not duplicate into its two consumers (the Adam moment updates),
-    so every clipped gradient is written to memory: for the full model at 64x64 that was 7.35 GB
-    of temporaries per train step instead of 4.90. One scalar factor multiplies here, and the
-    multiply fuses into both updates. Opt-in (``grad_clip_fused``): with it the README's demo (a
-    tiny model) trained in 252 s instead of 207 s on CPU; not yet understood."""
+    so every clipped gradient is written to memory (half again as many temporaries for the full model's
+    step). One scalar factor multiplies here, and the multiply fuses into both updates. Opt-in
+    (``grad_clip_fused``), as the demo's tiny model trains slower with it on CPU (figures:
+    ``docs/performance.md``)."""
 
     def update(updates, state, params=None):
         del params

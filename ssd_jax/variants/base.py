@@ -49,6 +49,8 @@ def register(cls: type[Variant]) -> type[Variant]:
     """Class decorator: make ``cls`` known by its ``name`` (one of ``ssd_jax.configs.VARIANTS``)."""
     if cls.name not in VARIANTS:
         raise ConfigError(f"variant {cls.name!r} is not one of ssd_jax.configs.VARIANTS; add its name there")
+    if cls.name in REGISTRY:
+        raise ValueError(f"variant {cls.name!r} is registered twice")
     REGISTRY[cls.name] = cls()
     return cls
 
@@ -56,7 +58,7 @@ def register(cls: type[Variant]) -> type[Variant]:
 def get(name: str) -> Variant:
     """The registered variant ``name``; ``ConfigError`` naming the known ones."""
     if name not in REGISTRY:
-        raise ConfigError(f"variant {name!r} is unknown (one of {', '.join(REGISTRY)})")
+        raise ConfigError(f"variant {name!r} is unknown (one of {', '.join(v for v in VARIANTS if v in REGISTRY)})")
     return REGISTRY[name]
 
 
