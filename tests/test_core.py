@@ -198,3 +198,26 @@ def test_the_inference_cli_runs_in_a_real_process(ckpt, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     expected = Pipeline.from_checkpoint(ckpt, processing_resolution=16)(img, sparse)
     np.testing.assert_allclose(np.load(tmp_path / "d.npy"), expected, atol=1e-5)
+
+
+def test_only_orbax_reads_abandoned_after_a_failed_restore_are_kept_quiet():
+    """asyncio logs a task garbage-collected with its exception unretrieved; those of Orbax's reads
+    after a failed restore are dropped (the tool names the failure in one line), any other is kept."""
+    import logging
+
+    from ssd_jax.runtime.cli_logging import HideAbandonedReads
+
+    def record(filename):
+        scope = {}
+        exec(compile("def read():\n    raise ValueError('OUT_OF_RANGE: byte range not valid')\n", filename, "exec"), scope)
+        try:
+            scope["read"]()
+        except ValueError:
+            info = sys.exc_info()
+        return logging.LogRecord("asyncio", logging.ERROR, __file__, 1, "Task exception was never retrieved\nfuture: <Task>",
+                                 None, info)
+
+    hide = HideAbandonedReads()
+    assert not hide.filter(record("/venv/site-packages/orbax/checkpoint/_src/serialization/serialization.py"))
+    assert hide.filter(record("/venv/site-packages/someone_else/tasks.py"))
+    assert hide.filter(logging.LogRecord("asyncio", logging.ERROR, __file__, 1, "another asyncio error", None, None))

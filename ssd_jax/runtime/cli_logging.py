@@ -28,9 +28,29 @@ def setup_logging(verbose: bool = False, fmt: str = "%(message)s") -> None:
         logger = logging.getLogger(name)
         if not any(isinstance(f, HideNoSpace) for f in logger.filters):
             logger.addFilter(HideNoSpace())
+    asyncio_log = logging.getLogger("asyncio")
+    if not any(isinstance(f, HideAbandonedReads) for f in asyncio_log.filters):
+        asyncio_log.addFilter(HideAbandonedReads())
     if not verbose:
         for noisy in ("absl", "orbax", "jax"):
             logging.getLogger(noisy).setLevel(logging.WARNING)
+
+
+class HideAbandonedReads(logging.Filter):
+    """After an Orbax restore has failed (a truncated checkpoint), the reads it had started are
+    garbage-collected with their exceptions unretrieved, and asyncio logs each as an ERROR with a
+    traceback ("Task exception was never retrieved"), before or after the tool's own line naming
+    the failure, as the collector runs. Those of Orbax's reads are dropped; any other is logged."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if not record.getMessage().startswith("Task exception was never retrieved"):
+            return True
+        tb = record.exc_info[2] if record.exc_info else None
+        while tb is not None:
+            if "/orbax/" in tb.tb_frame.f_code.co_filename.replace("\\", "/"):
+                return False
+            tb = tb.tb_next
+        return True
 
 
 def quiet_aborted_reads() -> None:
