@@ -23,6 +23,7 @@ def lstsq_torch(p, t, m):
 
 
 def batch(kind, b=5, shape=(17, 23)):
+    rng = np.random.default_rng(["random", "offset", "narrow"].index(kind))  # the same data in any test order
     p = rng.uniform(-1, 1, (b,) + shape).astype(np.float32)
     if kind == "offset":  # ill-conditioned for the normal equations: tiny spread on a big offset
         p = (100.0 + 1e-3 * p).astype(np.float32)
@@ -43,9 +44,12 @@ def test_matches_numpy_and_torch_lstsq(kind):
     assert not np.any(np.asarray(deg))
     for i in range(p.shape[0]):
         ref_np, ref_t = lstsq_numpy(p[i], t[i], m[i]), lstsq_torch(p[i], t[i], m[i])
-        np.testing.assert_allclose(ref_np, ref_t, rtol=1e-9, atol=1e-9)
-        # Compare the fitted values (what is used), relative to the target's scale.
+        # Compare the fitted values (what is used), relative to the target's scale: on the offset
+        # batch scale and shift are ill-conditioned, and the two float64 references differ in them
+        # by ~1e-9 relative while their fitted values agree.
         fit_ref = ref_np[0] * p[i].astype(np.float64) + ref_np[1]
+        fit_t = ref_t[0] * p[i].astype(np.float64) + ref_t[1]
+        assert np.abs(fit_ref - fit_t).max() / np.abs(t[i]).max() < 1e-9, (kind, i)
         fit = float(scale[i]) * p[i].astype(np.float64) + float(shift[i])
         tol = 1e-5 if kind == "random" else 2e-3
         assert np.abs(fit - fit_ref).max() / np.abs(t[i]).max() < tol, (kind, i)
