@@ -29,7 +29,7 @@ from ssd_jax.depth.interpolation import interpolate_batch
 from ssd_jax.model import SSDModel
 from ssd_jax.models.build import param_shapes
 from ssd_jax.sizes import format_size, size_arg
-from ssd_jax.variants import EARLY_FUSION, INTERPOLATED, early_params, encoder_of, parse_variants
+from ssd_jax.variants import EARLY_FUSION, INTERPOLATED, early_params, encoder_of, variants_arg
 
 from . import reference_configs as rc
 from .torch_early_fusion import TorchConditionalEncoder, TorchEarlyFusion
@@ -108,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--configs", choices=("full", "tiny"), default="full",
                    help="full: SD2 VAE + Marigold UNet; tiny: the test configs (default: %(default)s)")
     p.add_argument("--size", type=size_arg(8), default="96x64", help="image size WxH, multiples of 8 (default: %(default)s)")
-    p.add_argument("--variants", default=",".join(EARLY_FUSION), help="comma-separated (default: %(default)s)")
+    p.add_argument("--variants", type=variants_arg(EARLY_FUSION), default=",".join(EARLY_FUSION),
+                   help="comma-separated (default: %(default)s)")
     p.add_argument("--tol-module", type=float, default=1e-5, help="max relative error per module (default: %(default)s)")
     p.add_argument("--tol-run", type=float, default=1e-4, help="max relative error of the depth (default: %(default)s)")
     return p
@@ -118,10 +119,7 @@ def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     size = args.size
-    try:
-        names = parse_variants(args.variants, EARLY_FUSION)
-    except ValueError as e:
-        p.error(f"--variants: {e}")
+    names = args.variants
     jax.config.update("jax_default_matmul_precision", "highest")
     t0 = time.perf_counter()
     torch_side, params, configs = build(args.configs)

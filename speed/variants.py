@@ -25,6 +25,7 @@ import numpy as np
 
 from ssd_jax.runtime import cpu_process
 from ssd_jax.sizes import format_size, size_arg
+from ssd_jax.variants import variants_arg
 
 from . import host
 
@@ -83,7 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=size_arg(8), default="128x128", help="image size WxH (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="timed steps per variant (default: %(default)s)")
     p.add_argument("--warmup", type=int, default=1, help="untimed steps per variant first (default: %(default)s)")
-    p.add_argument("--variants", default=",".join(VARIANTS),
+    p.add_argument("--variants", type=variants_arg(), default=",".join(VARIANTS),
                    help="comma-separated; late fusion is timed first and last (default: all of them)")
     p.add_argument("--json", type=Path, help="write the rows here")
     return p
@@ -92,13 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
-    from ssd_jax.variants import parse_variants
 
     size = args.size
-    try:
-        names = parse_variants(args.variants)
-    except ValueError as e:
-        p.error(f"--variants: {e}")
+    names = args.variants
     if args.repeats < 1 or args.warmup < 0:
         p.error("--repeats must be >= 1 and --warmup >= 0")
     names = ["late_fusion", *[v for v in names if v != "late_fusion"], "late_fusion"]

@@ -183,6 +183,13 @@ def test_size_options_are_one_argparse_type(capsys):
             p.parse_args(["--size", bad])
         assert e.value.code == 2
         assert f"x: error: argument --size: size '{bad}' {why}" in capsys.readouterr().err
+    v = argparse.ArgumentParser(prog="v")
+    v.add_argument("--variants", type=variants.variants_arg(variants.EARLY_FUSION), default="frozen_vae_sparse")
+    assert v.parse_args([]).variants == ["frozen_vae_sparse"]
+    with pytest.raises(SystemExit) as e:
+        v.parse_args(["--variants", "late_fusion"])
+    assert e.value.code == 2 and "v: error: argument --variants: late_fusion: each must be one of frozen_vae_sparse" in \
+        capsys.readouterr().err
 
 
 @pytest.mark.cli

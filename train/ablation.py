@@ -28,7 +28,7 @@ from ssd_jax.runtime import compile_cache, cpu_process
 from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.locks import LockedError
-from ssd_jax.variants import parse_variants
+from ssd_jax.variants import variants_arg
 
 from .build import build_datasets
 from .checkpointing import TrainCheckpointError
@@ -125,7 +125,8 @@ def plot(results: dict, densities, path: Path) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m train.ablation", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, required=True, help="folder for the runs and the table")
-    p.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated (default: all of them)")
+    p.add_argument("--variants", type=variants_arg(), default=",".join(VARIANTS),
+                   help="comma-separated (default: all of them)")
     p.add_argument("--densities", default=",".join(f"{d:g}" for d in DENSITIES),
                    help="held-out condition densities, fractions of the pixels (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="write into an --out that holds other files")
@@ -146,10 +147,7 @@ def _main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose)
-    try:
-        names = parse_variants(args.variants)
-    except ValueError as e:
-        p.error(f"--variants: {e}")
+    names = args.variants
     try:
         densities = [float(d) for d in args.densities.split(",") if d.strip()]
     except ValueError:

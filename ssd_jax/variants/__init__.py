@@ -25,11 +25,20 @@ name in ``ssd_jax.configs.VARIANTS`` (which checks configs without importing the
 from ..configs import VARIANTS
 from . import conditional_encoder, early_fusion, late_fusion  # noqa: F401  (registration)
 from .base import REGISTRY, Variant, check_variant, condition_encoder_group, frozen_groups, get, groups, register, trained_groups
-from .trees import LATE_FUSION, decoder_of, early_params, encoder_of, from_late_fusion, parse_variants, widen_conv_in
+from .trees import (
+                    LATE_FUSION,
+                    decoder_of,
+                    early_params,
+                    encoder_of,
+                    from_late_fusion,
+                    parse_variants,
+                    variants_arg,
+                    widen_conv_in,
+)
 
 EARLY_FUSION = tuple(name for name in VARIANTS if name != LATE_FUSION)
 INTERPOLATED = tuple(name for name in VARIANTS if get(name).pre_completes)  # C is pre-completed before it is encoded
 
 __all__ = ["EARLY_FUSION", "INTERPOLATED", "LATE_FUSION", "REGISTRY", "Variant", "check_variant",
            "condition_encoder_group", "decoder_of", "early_params", "encoder_of", "frozen_groups", "from_late_fusion",
-           "get", "groups", "parse_variants", "register", "trained_groups", "widen_conv_in"]
+           "get", "groups", "parse_variants", "register", "trained_groups", "variants_arg", "widen_conv_in"]

@@ -12,6 +12,7 @@ weights applied to the condition latent.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 from collections.abc import Mapping
 
@@ -51,6 +52,18 @@ def parse_variants(text: str, allowed: tuple[str, ...] = VARIANTS) -> list[str]:
     if unknown or not names:
         raise ValueError(f"{', '.join(unknown) or 'none given'}: each must be one of {', '.join(allowed)}")
     return names
+
+
+def variants_arg(allowed: tuple[str, ...] = VARIANTS):
+    """An argparse ``type=`` for a comma-separated list of variants (:func:`parse_variants`): a bad
+    one is argparse's one-line usage error (exit 2) naming the option."""
+    def variants(text: str) -> list[str]:
+        try:
+            return parse_variants(text, allowed)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    return variants
 
 
 def widen_conv_in(unet: Mapping, latent_channels: int) -> dict:
