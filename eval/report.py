@@ -1,17 +1,22 @@
-"""Compare methods and checkpoints across several ``eval.run`` output folders, and with the paper.
+"""Compare methods and checkpoints across several eval.run output folders, and with the paper.
 
     python -m eval.report results/nyu_ssd results/nyu_interp results/kitti_ssd ... --out report/
-    python -m eval.report results/* --out report/ --paper-row ssd:ckpt_low=ssd-low-density
+    python -m eval.report results/* --out report/ --paper-row "Marigold-SSD (ckpt_low)=ssd-low-density"
 
 Writes ``report.md`` (the paper's Table 2 layout: a row per method, MAE / RMSE per dataset, from
-each run's prepared sparse condition; then the reproduction table: each measured row beside the
-paper's figures, ``eval/paper_results.json``, with the difference; then a table per sparsity
-sweep) and, for every dataset with a sweep, ``sweep_<dataset>.png`` with one curve per method.
+each run's prepared sparse condition, and the mean time per image after the compiling first call;
+then the reproduction table: each measured row beside the paper's figures,
+``eval/paper_results.json``, with the difference; then a table per sparsity sweep) and, for every
+dataset with a sweep, ``sweep_<dataset>.png``: MAE and RMSE against the number of points, a curve
+per method. The tables are printed too. Runs are shown under their names (eval.run's default
+says what ran, ``Marigold-SSD (demo/export)``; a run under an earlier version's default name,
+``ssd:export``, is shown under this one's).
 
 A run is compared with the paper's row of its algorithm (``ssd``, ``e2e-ls``, ``interpolation``);
-``--paper-row NAME=KEY`` picks another for the run named NAME (e.g. ``ssd-low-density`` for a model
-trained with ``--config paper_low_density``). Each paper row records what it was produced under
-(``produced_under``: who measured it, the protocol, the dtype, the empty prompt, the sampling):
+``--paper-row NAME=KEY`` picks another for the run named NAME, as shown or as its summary.json
+records it (e.g. ``ssd-low-density`` for a model trained with ``--config paper_low_density``);
+without it a run meets its algorithm's row, whatever its name. Each paper row records what it was
+produced under (``produced_under``: who measured it, the protocol, the dtype, the empty prompt, the sampling):
 a run set up otherwise is marked with what differs, and a dataset the row has no figure for is
 said so.
 """
@@ -25,11 +30,12 @@ import os
 import sys
 from pathlib import Path
 
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.paths import check_apart
 from ssd_jax.runtime.reading import read_json_object
 
-from .results import DATASET_TITLES, STORED, is_count, sweep_curve, sweep_plot, table2
+from .results import DATASET_TITLES, STORED, TIME_HEADER, display_name, is_count, sweep_curve, sweep_plot, table2
 
 PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
 
@@ -106,7 +112,8 @@ def setup_differences(summary: dict, dataset: str, produced_under: dict) -> list
 def reproduction_table(summaries: list[dict], paper: dict, rows: dict[str, str] | None = None) -> str:
     """Each measured method beside the paper's row: per dataset, MAE and RMSE measured / paper /
     difference (measured - paper), and the plain average over the paper's datasets when a method
-    has all of them. ``rows``: run name -> paper key (default: the run's algorithm). A cell whose
+    has all of them. ``rows``: run name (as shown, or as its summary recorded it) -> paper key
+    (default: the run's algorithm, not its name). A cell whose
     run was set up otherwise than the paper row (:func:`setup_differences`) is marked, and a
     dataset the paper row has no figure for is said so."""
     rows = rows or {}
@@ -114,8 +121,10 @@ def reproduction_table(summaries: list[dict], paper: dict, rows: dict[str, str] 
     for s in summaries:
         if STORED not in s["settings"]:
             continue
-        key = rows.get(s["method"], s.get("algorithm") or ("interpolation" if s["method"] == "interpolation" else "ssd"))
-        if key == "marigold-dc" and (s.get("sampling") or {}).get("ensemble", 1) > 1 and s["method"] not in rows:
+        recorded = s.get("recorded_method", s["method"])
+        chosen = rows.get(s["method"], rows.get(recorded))
+        key = chosen or s.get("algorithm") or ("interpolation" if recorded == "interpolation" else "ssd")
+        if key == "marigold-dc" and (s.get("sampling") or {}).get("ensemble", 1) > 1 and chosen is None:
             key = "marigold-dc-ensemble"
         entry = by_method.setdefault(s["method"], {"key": key, "cells": {}})
         entry["cells"][s["dataset"]] = s
@@ -195,6 +204,9 @@ def _check_summary(s: dict, path: Path) -> None:
 
 
 def load_summaries(folders: list[Path]) -> list[dict]:
+    """Each folder's ``summary.json``, checked; a run under an earlier version's default name
+    (``ssd:export``) is shown under this version's (:func:`eval.results.display_name`), the name it
+    recorded kept as ``recorded_method``."""
     out = []
     for f in folders:
         path = f / "summary.json"
@@ -206,6 +218,8 @@ def load_summaries(folders: list[Path]) -> list[dict]:
         _check_summary(s, path)
         if not s.get("complete", False):
             print(f"warning: {f} is incomplete (interrupted run): its figures cover only the images done", file=sys.stderr)
+        s["algorithm"] = s.get("algorithm") or ("interpolation" if s["method"] == "interpolation" else "ssd")
+        s["recorded_method"], s["method"] = s["method"], display_name(s)
         out.append(s)
     return out
 
@@ -214,9 +228,10 @@ def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | 
     out.mkdir(parents=True, exist_ok=True)
     main_entries = [{"method": s["method"], "dataset": s["dataset"], "summary": s["settings"][STORED], "label": ""}
                     for s in summaries if STORED in s["settings"]]
-    parts = ["# Depth completion results\n", "MAE / RMSE in metres over gt > 0, averaged over images.\n"]
+    parts = ["# Depth completion results\n", "MAE / RMSE in metres over gt > 0, averaged over images; time: the mean "
+             f"seconds per image ({TIME_HEADER}: the first call, which compiles, left out).\n"]
     if main_entries:
-        parts += ["## Benchmarks (prepared sparse condition)\n", table2(main_entries),
+        parts += ["## Benchmarks (prepared sparse condition)\n", table2(main_entries, times=True),
                   reproduction_table(summaries, load_paper_results(), paper_rows)]
     by_dataset: dict[str, dict] = {}
     for s in summaries:
@@ -225,7 +240,7 @@ def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | 
             by_dataset.setdefault(s["dataset"], {})[s["method"]] = curve
     for dataset, curves in by_dataset.items():
         title = DATASET_TITLES.get(dataset, dataset)
-        sweep_plot(out / f"sweep_{dataset}.png", curves, title)
+        sweep_plot(out / f"sweep_{dataset}.png", curves, title)  # one curve per method, named in its legend
         counts = sorted({k for c in curves.values() for k, _, _ in c})
         lines = [f"## Sparsity sweep: {title}\n", "| Method | " + " | ".join(f"{k} pts MAE / RMSE" for k in counts) + " |",
                  "| --- |" + " ---: |" * len(counts)]
@@ -233,7 +248,8 @@ def build_report(summaries: list[dict], out: Path, paper_rows: dict[str, str] | 
             val = {k: (a, b) for k, a, b in c}
             cells = (f"{val[k][0]:.3f} / {val[k][1]:.3f}" if k in val else "" for k in counts)
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
-        parts += ["\n".join(lines) + "\n", f"![sweep](sweep_{dataset}.png)\n"]
+        parts += ["\n".join(lines) + "\n", f"![{title}: MAE and RMSE against the number of sparse points]"
+                  f"(sweep_{dataset}.png)\n"]
     text = "\n".join(parts)
     tmp = out / ".report.md.partial"
     try:
@@ -284,12 +300,14 @@ def build_parser() -> argparse.ArgumentParser:
                          "e.g. ssd-low-density); repeatable")
     ap.add_argument("--force", action="store_true",
                     help="replace a report.md or sweep_*.png in --out that eval.report did not write")
+    ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return ap
 
 
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    setup_logging(args.verbose)
     paper = load_paper_results()
     rows = {}
     for item in args.paper_row:
@@ -304,6 +322,11 @@ def main(argv=None) -> int:
         check_apart({"--out": args.out}, {f"folder #{i + 1}": f for i, f in enumerate(args.folders)}, ReportError, may_hold=True)
         summaries = load_summaries(args.folders)
         check_unique(summaries, args.folders)
+        known = {n for s in summaries for n in (s["method"], s["recorded_method"])}
+        for name in rows:
+            if name not in known:
+                print(f"warning: --paper-row {name}=...: no run is named {name!r} (runs: "
+                      f"{', '.join(repr(s['method']) for s in summaries)})", file=sys.stderr)
         text = build_report(summaries, args.out, rows)
     except ReportError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -311,7 +334,8 @@ def main(argv=None) -> int:
     except OSError as e:
         print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
-    print(text)
+    print(text)  # both tables (Table 2's layout, the reproduction) and the sweeps' tables, as in report.md
+    print(f"written: {args.out / 'report.md'}", file=sys.stderr)
     return 0
 
 

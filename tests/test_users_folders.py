@@ -417,7 +417,7 @@ def test_eval_report_keeps_files_it_did_not_write_and_refuses_runs_that_would_hi
                           "--no-progress"]) == 0
     capsys.readouterr()
     assert report_main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "rep")]) == 2
-    assert "are both 'interpolation' on synthetic: one would hide the other" in capsys.readouterr().err
+    assert "are both 'barycentric interpolation' on synthetic: one would hide the other" in capsys.readouterr().err
     docs = tmp_path / "docs"
     docs.mkdir()
     (docs / "report.md").write_text("the user's notes")

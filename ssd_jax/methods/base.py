@@ -79,6 +79,7 @@ class Method:
     :meth:`build` and :meth:`arguments`, and :func:`register` makes them known by ``name``."""
 
     name: ClassVar[str]
+    title: ClassVar[str]  # a short display name, e.g. in eval.run's run names ("Marigold-SSD")
     summary: ClassVar[str]  # one line for --help and the docs
     differentiates: ClassVar[bool] = False  # back-propagates at inference (CPU processes keep XLA's flags)
     multistep: ClassVar[bool] = False  # takes Sampling settings

@@ -14,6 +14,7 @@ from .base import Method, register
 @register
 class E2ELS(Method):
     name = "e2e-ls"
+    title = "Marigold-E2E + LS"
     summary = "Marigold-E2E + LS: one step, the plain VAE decoder without the condition, least squares"
     plain_decoder_from = "Marigold-E2E"
 

@@ -19,6 +19,7 @@ from .multistep import MultiStep
 @register
 class MarigoldDC(MultiStep):
     name = "marigold-dc"
+    title = "Marigold-DC"
     summary = "Marigold-DC: DDIM steps guided by the points (latent, scale and shift optimised at each)"
     differentiates = True
     timestep_spacing = "trailing"  # DDIMScheduler.from_config(..., timestep_spacing="trailing") in its code

@@ -23,6 +23,7 @@ from .multistep import MultiStep
 @register
 class MarigoldLS(MultiStep):
     name = "marigold-ls"
+    title = "Marigold + LS"
     summary = "Marigold + LS: Marigold's DDIM sampling, the members ensembled, then least squares"
     fit = "ls"  # ssd_jax.marigold.fit_to_points
 

@@ -10,5 +10,6 @@ from .marigold_ls import MarigoldLS
 @register
 class MarigoldOptim(MarigoldLS):
     name = "marigold-optim"
+    title = "Marigold + optim"
     summary = "Marigold + optim: Marigold + LS with scale and shift fitted by Adam on the L1 + L2 loss"
     fit = "optim"

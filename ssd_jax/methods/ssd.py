@@ -13,6 +13,7 @@ from .base import Method, register
 @register
 class SSD(Method):
     name = "ssd"
+    title = "Marigold-SSD"
     summary = "Marigold-SSD: one step, the sparse condition through the model's variant, least squares"
 
     @classmethod
