@@ -22,7 +22,18 @@ from ssd_jax.runtime.reading import read_json_object
 from .layout import EvalSet, LayoutError
 from .methods import SSD, Interpolation
 from .protocols import Protocol, ProtocolError
-from .results import STORED, RowWriter, read_rows, setting_order, summarize, sweep_curve, sweep_plot, table2
+from .results import (
+    STORED,
+    RowWriter,
+    legacy_run_names,
+    read_rows,
+    run_name,
+    setting_order,
+    summarize,
+    sweep_curve,
+    sweep_plot,
+    table2,
+)
 from .sampling import SEED, sparse_from_gt
 
 log = logging.getLogger("eval")
@@ -81,30 +92,25 @@ def open_run(req: EvalRequest) -> Run:
     if req.method != "interpolation" and not req.checkpoint.exists():
         raise EvalError(f"checkpoint {req.checkpoint} does not exist")
     protocol = evalset.protocol
-    if req.processing_resolution is None:
+    trained = trained_resolution(req.checkpoint) if req.checkpoint and req.method != "interpolation" else None
+    if req.processing_resolution is None and trained is not None:  # a model trained at its own size (the demo's)
+        resolution, processing_hw = trained, None
+        log.info("processing at longer side %d, the resolution %s was trained at (--processing-resolution "
+                 "overrides it)", trained, req.checkpoint)
+    elif req.processing_resolution is None:
         resolution, processing_hw = protocol.processing_resolution, protocol.processing_size
     else:
         resolution, processing_hw = req.processing_resolution, None
-    label = req.method
     if req.sampling:
-        from ssd_jax import methods as registry
         from ssd_jax.pipeline import InputError, Sampling
 
         try:
             sampling = Sampling(*req.sampling).for_method(req.method)
         except InputError as e:
             raise EvalError(f"--{e}") from None
-        label += f"({sampling.steps} steps, E={sampling.ensemble}, seed {sampling.seed}"
-        chooses = len(registry.get(req.method).ensemblings) > 1  # Marigold-DC has one way to combine members
-        label += f", {sampling.ensembling} ensembling)" if sampling.ensemble > 1 and chooses else ")"
     model = checkpoint_config(req.checkpoint) if req.checkpoint and req.method != "interpolation" else None
-    if model is not None and req.dtype != "float32":
-        label += f" {req.dtype}"
     variant = model.get("variant", "late_fusion") if model is not None else None
-    if variant not in (None, "late_fusion"):  # an early-fusion ablation model: its rows say so
-        label += f"[{variant}]"
-    name = req.name or (f"{label}:{req.checkpoint.resolve().name}" if req.checkpoint else label)
-    config = {"data": str(Path(req.data).resolve()), "dataset": evalset.dataset, "method": name,
+    config = {"data": str(Path(req.data).resolve()), "dataset": evalset.dataset, "method": req.name,
               "algorithm": req.method, "checkpoint": str(Path(req.checkpoint).resolve()) if req.checkpoint else None,
               "dtype": req.dtype if req.checkpoint else None, "processing_resolution": resolution,
               "processing_size": list(processing_hw) if processing_hw else None,
@@ -116,6 +122,8 @@ def open_run(req: EvalRequest) -> Run:
         config["variant"] = variant
     if model is not None:  # the empty prompt it was converted with (padding None: before it was recorded)
         config["prompt"] = {"tokens": model.get("prompt_tokens", 77), "padding": model.get("prompt_padding")}
+    if not req.name:  # what ran, readably: "Marigold-SSD (demo/export)", "Marigold-DC, 50 steps (marigold)"
+        config["method"] = run_name(config)
     names = evalset.names[: req.limit] if req.limit else evalset.names
     return Run(req, evalset, config, names, resolution, processing_hw)
 
@@ -130,11 +138,22 @@ def checkpoint_config(checkpoint: Path) -> dict:
         raise EvalError(str(e)) from None
 
 
+def trained_resolution(checkpoint: Path) -> int | None:
+    """The processing resolution a checkpoint records it was trained at (None: a converted one)."""
+    from ssd_jax.checkpoint import CheckpointError, read_meta, recorded_resolution
+
+    try:
+        return recorded_resolution(read_meta(checkpoint), checkpoint)
+    except CheckpointError as e:
+        raise EvalError(str(e)) from None
+
+
 def as_recorded_now(before: dict, config: dict) -> dict:
     """An older ``run.json`` with what its run meant where it lacks a key this version records: the
     checkpoint's prompt (read from the same checkpoint now), the per-member fit its multi-step
-    runs ensembled with (``points``; one member is the same either way) and a bfloat16 run's name
-    without the dtype."""
+    runs ensembled with (``points``; one member is the same either way) and, for a run under the
+    default name, the default name an earlier version gave it (``ssd:export``, a bfloat16 run's
+    without the dtype): this version's."""
     before = dict(before)
     if "prompt" not in before and "prompt" in config:
         before["prompt"] = config["prompt"]
@@ -142,9 +161,8 @@ def as_recorded_now(before: dict, config: dict) -> dict:
     if isinstance(sampling, dict) and "ensembling" not in sampling and "sampling" in config:
         old = "points" if sampling.get("ensemble", 1) > 1 else config["sampling"]["ensembling"]
         before["sampling"] = {**sampling, "ensembling": old}
-    dtype = config.get("dtype")
-    if dtype and dtype != "float32" and before.get("dtype") == dtype and isinstance(before.get("method"), str) \
-            and f" {dtype}" not in before["method"] and config["method"].replace(f" {dtype}", "", 1) == before["method"]:
+    if isinstance(before.get("method"), str) and config["method"] == run_name(config) and \
+            before["method"] in legacy_run_names(config):
         before["method"] = config["method"]
     return before
 

@@ -25,7 +25,7 @@ from PIL import Image
 
 from ssd_jax.runtime.paths import inside
 from ssd_jax.runtime.reading import read_rgb as read_rgb_file
-from ssd_jax.synthetic import render_scene
+from ssd_jax.synthetic import HELD_OUT_SIZE, held_out_scene
 
 from .layout import Sample
 from .lidar_filter import filter_lidar_outliers
@@ -335,8 +335,11 @@ def ddad(src: Path, window: int = 7, threshold: float = 1.5) -> Iterator[Sample]
                      read_png_depth(root / "gt" / f"{name}.png", 256.0), k)
 
 
-def synthetic(count: int = 16, size: tuple[int, int] = (240, 320), num_points: int = 500, seed: int = 0) -> Iterator[Sample]:
-    """Ray-cast rooms and streets (alternating) with ``num_points`` seeded points of their GT."""
+def synthetic(count: int = 16, size: tuple[int, int] = HELD_OUT_SIZE, num_points: int | None = None,
+              seed: int = 0) -> Iterator[Sample]:
+    """The demo's held-out rooms (``ssd_jax.synthetic.held_out_scene``: the scenes and points that
+    ``python -m train.run`` scores with ``seed``, its run's), or with ``num_points`` seeded points of
+    their GT instead of its 1% of the pixels."""
     for i in range(count):
-        rgb, depth = render_scene(i, "room" if i % 2 == 0 else "street", size[0], size[1], seed + 50_000)
-        yield Sample(f"{i:04d}", rgb, sparse_from_gt(depth, num_points, SEED), depth)
+        rgb, gt, sparse = held_out_scene(i, size, seed)
+        yield Sample(f"{i:04d}", rgb, sparse if num_points is None else sparse_from_gt(gt, num_points, SEED), gt)

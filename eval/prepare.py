@@ -1,9 +1,9 @@
-"""Convert a benchmark's own release into the common evaluation layout (``eval/layout.py``).
+"""Convert a benchmark's own release into the common evaluation layout (rgb/, sparse/, gt/, meta.json).
 
     python -m eval.prepare --dataset nyu --src RAW --out data/nyu
     python -m eval.prepare --dataset scannet --src scans/ --split marigold_dc_scannet.txt --out data/scannet
     python -m eval.prepare --dataset void1500 --src void_release/ --out data/void1500
-    python -m eval.prepare --dataset synthetic --out data/synthetic [--count 16]
+    python -m eval.prepare --dataset synthetic --out data/synthetic    # the demo's 16 held-out rooms, no --src
     python -m eval.prepare --dataset nyu --protocol marigold-dc --src RAW --out data/nyu_dc
 
 Datasets: nyu, scannet, ibims, void150, void500, void1500, kitti, ddad, synthetic (see
@@ -40,7 +40,7 @@ def samples(name: str, src: Path | None, args):
         h, w = args.size
         if max(h, w) > 4096:
             raise SystemExit(f"error: --size {format_size(args.size)}: the synthetic scenes are at most 4096 pixels on a side")
-        return datasets.synthetic(args.count, (h, w), args.num_points or 500)
+        return datasets.synthetic(args.count, (h, w), args.num_points, args.seed)
     if src is None:
         raise SystemExit(f"error: --src is required for --dataset {name}")
     if not src.exists():
@@ -83,9 +83,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--src", type=Path, help="the dataset's release as downloaded (not needed for synthetic)")
     ap.add_argument("--out", type=Path, required=True, help="new folder for the common layout")
     ap.add_argument("--split", type=Path, help="ScanNet: the frame list (lines 'sceneXXXX_XX/frame')")
-    ap.add_argument("--num-points", type=int, help="points sampled from GT (ScanNet 500, iBims-1 1000, synthetic 500)")
-    ap.add_argument("--count", type=int, default=16, help="synthetic: number of scenes (default: %(default)s)")
-    ap.add_argument("--size", type=size_arg(), default="320x240", help="synthetic: image size WxH (default: %(default)s)")
+    ap.add_argument("--num-points", type=int,
+                    help="points sampled from GT (ScanNet 500, iBims-1 1000; synthetic: 1%% of the pixels, as train.run "
+                         "scores)")
+    ap.add_argument("--count", type=int, default=16,
+                    help="synthetic: number of scenes (default: %(default)s, as train.run's demo)")
+    ap.add_argument("--size", type=size_arg(), default="64x64",
+                    help="synthetic: image size WxH (default: %(default)s, the demo's training size)")
+    ap.add_argument("--seed", type=int, default=0, help="synthetic: the train.run seed whose held-out scenes to write "
+                                                        "(default: %(default)s, the demo's)")
     ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs")
     return ap
 

@@ -40,9 +40,11 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwrite: bool = False,
-                    decoder_is_vae: bool = False) -> Path:
+                    decoder_is_vae: bool = False, processing_resolution: int | None = None) -> Path:
     """Write an inference checkpoint. Refuses to replace an existing path unless ``overwrite``.
     ``decoder_is_vae``: D_C was initialised from the VAE and not trained (see the module docstring).
+    ``processing_resolution``: the longer side the model was trained at, recorded for the tools'
+    default (:func:`recorded_resolution`); None records none (they then use Marigold's 768).
 
     Orbax writes to a temporary directory and renames it when complete, so an interrupted save
     never leaves a checkpoint that loads. Replacing one builds the new copy beside it and then
@@ -71,6 +73,8 @@ def save_checkpoint(path: str | Path, params: Mapping, config: SSDConfig, overwr
     if config.variant == LATE_FUSION and has_condition_mask(params["conditional_decoder"]) != config.condition_mask:
         raise CheckpointError(f"the conditional decoder's params do not match condition_mask={config.condition_mask}")
     meta = {"format": FORMAT, "version": VERSION, "config": config.to_dict(), "decoder_is_vae": bool(decoder_is_vae)}
+    if processing_resolution is not None:
+        meta["processing_resolution"] = _valid_resolution(processing_resolution, "processing_resolution")
     try:
         with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as ckpt:
             ckpt.save(target, args=ocp.args.Composite(params=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)))
@@ -106,6 +110,8 @@ def read_meta(path: str | Path) -> dict:
         hint = ""
         if path.is_dir() and (path / "unet").is_dir():
             hint = " (it looks like a diffusers folder: convert it first with `python -m convert --src DIR --out CKPT`)"
+        elif path.is_dir() and (path / "export" / "meta" / "metadata").is_file():
+            hint = f" (it looks like a train.run workdir: its inference checkpoint is {path / 'export'})"
         raise CheckpointError(f"{path} is not an ssd-jax checkpoint{hint}")
     meta = read_json_object(meta_file, CheckpointError, "checkpoint meta")
     if meta.get("format") != FORMAT:
@@ -149,6 +155,23 @@ def load_checkpoint(path: str | Path) -> tuple[dict, SSDConfig]:
     """``(params, config)``; params as numpy float32 arrays."""
     params, config, _ = read_checkpoint(path)
     return params, config
+
+
+def _valid_resolution(value, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 < value <= MAX_RECORDED_RESOLUTION:
+        raise CheckpointError(f"{what} must be an integer in 1..{MAX_RECORDED_RESOLUTION}, got {value!r}")
+    return value
+
+
+MAX_RECORDED_RESOLUTION = 8192
+
+
+def recorded_resolution(meta: Mapping, path: str | Path = "") -> int | None:
+    """The processing resolution (longer side, pixels) a checkpoint records it was trained at, or
+    None (a converted checkpoint records none). A malformed value raises :class:`CheckpointError`."""
+    if meta.get("processing_resolution") is None:
+        return None
+    return _valid_resolution(meta["processing_resolution"], f"checkpoint {path}: its meta's processing_resolution")
 
 
 def read_checkpoint(path: str | Path) -> Checkpoint:

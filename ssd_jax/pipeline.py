@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import methods
-from .checkpoint import read_checkpoint
+from .checkpoint import read_checkpoint, recorded_resolution
 from .configs import SSDConfig
 from .methods import Inputs, Sampling
 from .model import SSDModel
@@ -184,6 +184,7 @@ class Pipeline:
         self.runner = kind(self.model, sampling)
         self.sampling = self.runner.sampling
         self._compiled: dict = {}  # (input shapes, processing size) -> compiled forward
+        self.last_call_compiled = False  # whether the last call compiled a forward (its time includes that)
 
     def _compiled_for(self, args: tuple, size: tuple[int, int]):
         """The forward compiled for these shapes: the first of the method's forwards (fastest
@@ -206,13 +207,17 @@ class Pipeline:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, dtype: Any = jnp.float32,
-                        processing_resolution: int = DEFAULT_PROCESSING_RESOLUTION, method: str = "ssd",
+                        processing_resolution: int | None = None, method: str = "ssd",
                         conv_algorithm: str | None = None, sampling: Sampling | None = None) -> Pipeline:
         """A checkpoint the method cannot run raises ``CheckpointError`` naming why (``e2e-ls`` and
-        the Marigold methods need a fresh conversion, whose D_C decoder is still the VAE's)."""
+        the Marigold methods need a fresh conversion, whose D_C decoder is still the VAE's).
+        ``processing_resolution`` None: the one the checkpoint records it was trained at (``train.run``'s
+        demo records 64), else ``DEFAULT_PROCESSING_RESOLUTION`` (Marigold's 768)."""
         kind = methods.get(method)
         params, config, meta = read_checkpoint(path)
         kind.check_checkpoint(path, params, config, meta)
+        if processing_resolution is None:
+            processing_resolution = recorded_resolution(meta, path) or DEFAULT_PROCESSING_RESOLUTION
         return cls(params, config, dtype, processing_resolution, method, conv_algorithm, sampling)
 
     def __call__(self, image: Any, sparse: Any, processing_resolution: int | None = None,
@@ -239,7 +244,10 @@ class Pipeline:
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
         inputs = Inputs(resize_and_pad(jnp.asarray(rgb[None]), size, psize), grid, grid_valid, depth, valid, size, psize)
         args = (self.params, *self.runner.arguments(inputs))
-        out, rel, degenerate = self.runner.finish(self._compiled_for(args, size)(*args), inputs)
+        known = len(self._compiled)
+        compiled = self._compiled_for(args, size)
+        self.last_call_compiled = len(self._compiled) > known
+        out, rel, degenerate = self.runner.finish(compiled(*args), inputs)
         degenerate = bool(np.asarray(degenerate)[0])
         if degenerate:
             log.warning("the prediction is constant over the sparse points: depth set to their mean")

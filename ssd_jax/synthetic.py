@@ -147,3 +147,39 @@ def render_scene(index: int, kind: str, h: int, w: int, seed: int = 0):
     depth = np.where(sky, 0.0, hit.t * d_cam[:, 2])
     return ((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(h, w, 3),
             depth.astype(np.float32).reshape(h, w))
+
+
+# The demo's held-out scenes (``python -m train.run``'s evaluation, ``eval.prepare --dataset synthetic``
+# and the sample in ``samples/``): rooms rendered with seed ``seed + HELD_OUT_SEED``, their depth
+# kept in millimetres (the Hypersim layout's uint16 PNG), and points drawn at HELD_OUT_DENSITY.
+HELD_OUT_SEED = 10_000
+HELD_OUT_DENSITY = 0.01
+HELD_OUT_POINTS_SEED = 1234
+HELD_OUT_SIZE = (64, 64)  # (H, W): the demo's training size
+HYPERSIM_MAX_DEPTH = 65.0  # metres: the Hypersim reader's valid range is (1e-5, 65)
+
+
+def sample_sparse(valid: np.ndarray, density: float, rng: np.random.Generator) -> np.ndarray:
+    """``round(density * H * W)`` points drawn uniformly among valid GT pixels (at least 2): bool ``[H, W]``."""
+    idx = np.flatnonzero(valid)
+    k = int(min(len(idx), max(2, round(density * valid.size))))
+    mask = np.zeros(valid.size, bool)
+    mask[rng.choice(idx, k, replace=False)] = True
+    return mask.reshape(valid.shape)
+
+
+def held_out_points(valid: np.ndarray, index: int, density: float = HELD_OUT_DENSITY) -> np.ndarray:
+    """The held-out scene ``index``'s sparse points: bool ``[H, W]``, seeded by the scene's index."""
+    return sample_sparse(valid, density, np.random.default_rng([HELD_OUT_POINTS_SEED, index]))
+
+
+def held_out_scene(index: int, size: tuple[int, int] = HELD_OUT_SIZE, seed: int = 0,
+                   density: float = HELD_OUT_DENSITY) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The demo's held-out scene ``index`` as ``train.run`` scores it: ``(rgb uint8 [H, W, 3], gt float32
+    [H, W] metres (0 = no depth), sparse float32 [H, W] metres (0 = missing))``; ``seed``: the run's."""
+    rgb, depth = render_scene(index, "room", size[0], size[1], seed + HELD_OUT_SEED)
+    depth = (np.round(depth * 1000).astype(np.uint16) / 1000.0).astype(np.float32)  # as the PNG stores it
+    valid = (depth > 1e-5) & (depth < HYPERSIM_MAX_DEPTH)
+    gt = np.where(valid, depth, 0.0).astype(np.float32)
+    sparse = np.where(held_out_points(valid, index, density), gt, 0.0).astype(np.float32)
+    return rgb, gt, sparse

@@ -228,3 +228,54 @@ def test_only_orbax_reads_abandoned_after_a_failed_restore_are_kept_quiet():
     assert not hide.filter(record("/venv/site-packages/orbax/checkpoint/_src/serialization/serialization.py"))
     assert hide.filter(record("/venv/site-packages/someone_else/tasks.py"))
     assert hide.filter(logging.LogRecord("asyncio", logging.ERROR, __file__, 1, "another asyncio error", None, None))
+
+
+def test_a_checkpoint_records_the_resolution_it_was_trained_at_and_the_tools_use_it(tmp_path):
+    import json
+
+    params, config = tiny_model()
+    trained = save_checkpoint(tmp_path / "trained", params, config, decoder_is_vae=True, processing_resolution=48)
+    assert Pipeline.from_checkpoint(trained).processing_resolution == 48  # as train.run's demo export records 64
+    assert Pipeline.from_checkpoint(trained, processing_resolution=0).processing_resolution == 0  # the caller's wins
+    converted = save_checkpoint(tmp_path / "converted", params, config, decoder_is_vae=True)  # convert records none
+    assert Pipeline.from_checkpoint(converted).processing_resolution == 768
+    meta_file = Path(trained) / "meta" / "metadata"
+    for bad in ("64", 0, True, 10**6):  # an untrusted meta: named, never used
+        meta = json.loads(meta_file.read_text())
+        meta_file.write_text(json.dumps({**meta, "processing_resolution": bad}))
+        with pytest.raises(checkpoint.CheckpointError, match="processing_resolution must be an integer"):
+            Pipeline.from_checkpoint(trained)
+    with pytest.raises(checkpoint.CheckpointError, match="processing_resolution must be an integer"):
+        save_checkpoint(tmp_path / "refused", params, config, processing_resolution=-1)
+    assert not (tmp_path / "refused").exists()
+
+
+def test_the_shipped_sample_is_the_demos_held_out_scene_0():
+    from PIL import Image
+
+    from ssd_jax.synthetic import held_out_scene
+
+    rgb, gt, sparse = held_out_scene(0)
+    folder = ROOT / "samples" / "room"
+    np.testing.assert_array_equal(np.asarray(Image.open(folder / "image.png")), rgb)
+    np.testing.assert_array_equal(np.load(folder / "gt.npy"), gt)
+    np.testing.assert_array_equal(np.load(folder / "sparse.npy"), sparse)
+    assert rgb.shape == (64, 64, 3) and int((sparse > 0).sum()) == 41  # 1% of 4096 pixels
+    assert np.all(sparse[sparse > 0] == gt[sparse > 0]) and 1.0 < gt[gt > 0].min() < gt.max() < 65.0
+
+
+def test_the_version_is_the_packages():
+    import tomllib
+
+    import ssd_jax
+
+    assert ssd_jax.__version__ == tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+
+
+def test_a_train_run_workdir_given_as_the_checkpoint_points_at_its_export(ckpt, tmp_path):
+    import shutil
+
+    shutil.copytree(ckpt, tmp_path / "demo" / "export")
+    with pytest.raises(checkpoint.CheckpointError, match="looks like a train.run workdir: its inference checkpoint is "
+                                                         f"{tmp_path / 'demo' / 'export'}"):
+        Pipeline.from_checkpoint(tmp_path / "demo")

@@ -329,3 +329,25 @@ def test_prepare_refuses_to_overwrite_and_names_missing_src(tmp_path, capsys):
     assert "already holds a prepared dataset" in capsys.readouterr().err
     assert prepare_main(["--dataset", "kitti", "--src", str(tmp_path), "--out", str(_out(tmp_path, "k"))]) == 2
     assert "val_selection_cropped" in capsys.readouterr().err
+
+
+def test_the_synthetic_benchmark_is_the_scenes_and_points_train_run_scores(tmp_path):
+    """eval.prepare --dataset synthetic writes the demo's held-out rooms: the images, GT and points
+    that train.run's evaluation reads from its Hypersim-layout val split (the same files, the same
+    seeded draw of 1% of the pixels), so train.run, eval.run and infer score the same inputs."""
+    from train.data.datasets import Hypersim
+    from train.data.loader import sample_sparse
+    from train.data.synthetic import write_hypersim_layout
+
+    write_hypersim_layout(tmp_path / "hypersim", "val", 3, 64, 64, seed=0)  # as train.run's build_datasets
+    val = Hypersim(tmp_path / "hypersim", "val", size=None)
+    assert prepare_main(["--dataset", "synthetic", "--out", str(tmp_path / "s"), "--count", "3"]) == 0
+    es = EvalSet(tmp_path / "s")
+    assert es.names == ["0000", "0001", "0002"] and es.protocol.processing_resolution == 0  # native, 64x64
+    for i, name in enumerate(es.names):
+        s, t = es.load(name), val.load(i)
+        points = sample_sparse(t["valid"], 0.01, np.random.default_rng([1234, i]))  # train/evaluate.py's draw
+        np.testing.assert_array_equal(s.rgb, t["rgb"])
+        np.testing.assert_array_equal(s.gt, np.where(t["valid"], t["depth"], 0))
+        np.testing.assert_array_equal(s.sparse, np.where(points, t["depth"], 0))
+        assert s.rgb.shape == (64, 64, 3) and int((s.sparse > 0).sum()) == 41

@@ -89,7 +89,8 @@ def test_eval_run_checkpoint_and_interpolation_end_to_end_with_report(setup, tmp
     for out in (ssd, interp):
         rows = _rows(out / "results.csv")
         assert len(rows) == 4 and {r["setting"] for r in rows} == {"stored"}
-        assert all(int(r["num_points"]) == 500 for r in rows) and all(float(r["latency_s"]) > 0 for r in rows)
+        assert all(int(r["num_points"]) == round(0.01 * 64 * 48) for r in rows)  # 1% of the pixels
+        assert all(float(r["latency_s"]) > 0 for r in rows)
         summary = json.loads((out / "summary.json").read_text())
         st = summary["settings"]["stored"]
         assert summary["complete"] and st["evaluated"] == 4 and st["mae"] > 0 and st["rmse"] >= st["mae"]
@@ -120,7 +121,8 @@ def test_eval_run_checkpoint_and_interpolation_end_to_end_with_report(setup, tmp
                      "20,100", "--processing-resolution", "64", "--no-progress", "--limit", "2"]) == 0
     assert report_main([str(ssd), str(interp), str(sweep), str(ssd_sweep), "--out", str(tmp_path / "report")]) == 0
     report = (tmp_path / "report" / "report.md").read_text()
-    assert "| ssd:ckpt |" in report and "| interpolation |" in report and "Sparsity sweep: Synthetic" in report
+    assert "| Marigold-SSD (ckpt) |" in report and "| barycentric interpolation |" in report
+    assert "Sparsity sweep: Synthetic" in report
     assert (tmp_path / "report" / "sweep_synthetic.png").is_file()
 
 
@@ -268,7 +270,7 @@ def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_de
         assert float(b["mae"]) == pytest.approx(float(a["mae"]), rel=1e-5)
         assert float(b["rmse"]) == pytest.approx(float(a["rmse"]), rel=1e-5)
     summary = json.loads((tmp_path / "e2e_ls" / "summary.json").read_text())
-    assert summary["algorithm"] == "e2e-ls" and summary["method"] == "e2e-ls:e2e_ckpt"
+    assert summary["algorithm"] == "e2e-ls" and summary["method"] == "Marigold-E2E + LS (e2e_ckpt)"
     assert summary["protocol"]["name"] == "paper"
     st = summary["settings"]["stored"]
     lat = [float(r["latency_s"]) for r in e2e]
@@ -277,17 +279,24 @@ def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_de
     # Marigold + LS: its settings name the run and are kept in run.json.
     assert run_main([*common, "--method", "marigold-ls", "--steps", "2", "--out", str(tmp_path / "mls")]) == 0
     summary = json.loads((tmp_path / "mls" / "summary.json").read_text())
-    assert summary["method"] == "marigold-ls(2 steps, E=1, seed 2024):e2e_ckpt" and summary["algorithm"] == "marigold-ls"
+    assert summary["method"] == "Marigold + LS, 2 steps (e2e_ckpt)" and summary["algorithm"] == "marigold-ls"
     assert summary["sampling"] == {"steps": 2, "ensemble": 1, "seed": 2024, "ensembling": "marigold"}
     assert summary["settings"]["stored"]["evaluated"] == 2 and summary["prompt"] == {"tokens": 77, "padding": "max_length"}
     assert run_main([*common, "--method", "marigold-ls", "--steps", "3", "--out", str(tmp_path / "mls")]) == 2
     assert "holds results of a different run" in capsys.readouterr().err
-    # A results folder recorded before the prompt and the ensembling were kept: the same command resumes it.
+    # A results folder recorded before the prompt, the ensembling and the readable names were kept: the same
+    # command resumes it (nothing scored again), under this version's name.
     record = json.loads((tmp_path / "mls" / "run.json").read_text())
     record.pop("prompt")
     record["sampling"].pop("ensembling")
+    record["method"] = "marigold-ls(2 steps, E=1, seed 2024):e2e_ckpt"
     (tmp_path / "mls" / "run.json").write_text(json.dumps(record))
+    before = _rows(tmp_path / "mls" / "results.csv")
     assert run_main([*common, "--method", "marigold-ls", "--steps", "2", "--out", str(tmp_path / "mls")]) == 0
+    assert _rows(tmp_path / "mls" / "results.csv") == before
+    assert json.loads((tmp_path / "mls" / "summary.json").read_text())["method"] == "Marigold + LS, 2 steps (e2e_ckpt)"
+    assert run_main([*common, "--method", "marigold-ls", "--steps", "2", "--name", "mine", "--out", str(tmp_path / "mls")]) == 2
+    assert "method: 'marigold-ls(2 steps, E=1, seed 2024):e2e_ckpt' -> 'mine'" in capsys.readouterr().err
     # A checkpoint with a trained D_C (the fixture's random fusion weights) has no plain decoder.
     assert run_main(["--data", str(d / "data"), "--checkpoint", str(d / "ckpt"), "--method", "e2e-ls",
                      "--out", str(tmp_path / "refused"), "--no-progress"]) == 2
@@ -300,10 +309,10 @@ def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_de
     for r in runs:
         r["dataset"] = "nyu"  # as if on NYUv2 at the protocol's processing size, to meet the paper's figures
         r.pop("processing_resolution")
-    table = reproduction_table(runs, paper, {"ssd:e2e_ckpt": "ssd-low-density"})
+    table = reproduction_table(runs, paper, {"Marigold-SSD (e2e_ckpt)": "ssd-low-density"})
     e2e_mae = runs[1]["settings"]["stored"]["mae"]
-    assert f"| e2e-ls:e2e_ckpt (e2e-ls) | NYUv2 | {e2e_mae:.3f} | 0.134 | {e2e_mae - 0.134:+.3f} |" in table
-    assert "| ssd:e2e_ckpt (ssd-low-density) | NYUv2 |" in table and "| 0.045 |" in table
+    assert f"| Marigold-E2E + LS (e2e_ckpt) (e2e-ls) | NYUv2 | {e2e_mae:.3f} | 0.134 | {e2e_mae - 0.134:+.3f} |" in table
+    assert "| Marigold-SSD (e2e_ckpt) (ssd-low-density) | NYUv2 |" in table and "| 0.045 |" in table
     assert "Set up otherwise" not in table and "No paper figure" not in table  # SSD's runs: as the paper's
     # Marigold + LS's row is Marigold-DC's: its protocol (NYUv2 at 768), 10 members, Marigold's prompt.
     mls = json.loads((tmp_path / "mls" / "summary.json").read_text())
@@ -311,11 +320,11 @@ def test_e2e_ls_equals_ssd_on_a_fresh_conversion_and_is_refused_for_a_trained_de
     mls.pop("processing_resolution")
     synthetic = {**runs[0], "dataset": "synthetic"}
     table = reproduction_table([mls, synthetic], paper)
-    name = "marigold-ls(2 steps, E=1, seed 2024):e2e_ckpt"
+    name = "Marigold + LS, 2 steps (e2e_ckpt)"
     assert f"| {name} (marigold-ls) | NYUv2 † |" in table
     assert (f"- † {name} on NYUv2: protocol paper (the row's: marigold-dc); prompt max_length (the row's: do_not_pad); "
             "ensemble 1 (the row's: 10)") in table
-    assert "- ssd:e2e_ckpt: the paper row 'ssd' has no figure for Synthetic" in table
+    assert "- Marigold-SSD (e2e_ckpt): the paper row 'ssd' has no figure for Synthetic" in table
     assert "| no figure |" in table
     mls["sampling"]["ensemble"], mls["prompt"]["padding"], mls["protocol"]["name"] = 10, "do_not_pad", "marigold-dc"
     assert "Set up otherwise" not in reproduction_table([mls], paper)  # now as the row's
@@ -355,6 +364,7 @@ def test_eval_run_takes_an_early_fusion_checkpoint_and_names_its_variant(setup, 
     assert run_main(["--data", str(d / "data"), "--checkpoint", str(tmp_path / "ckpt"), "--out", str(out),
                      "--processing-resolution", "64", "--no-progress", "--limit", "2"]) == 0
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["method"] == "ssd[frozen_vae_interpolated]:ckpt" and summary["variant"] == "frozen_vae_interpolated"
+    assert summary["method"] == "Marigold-SSD, frozen_vae_interpolated variant (ckpt)"
+    assert summary["variant"] == "frozen_vae_interpolated"
     st = summary["settings"]["stored"]
     assert st["evaluated"] == 2 and st["mae"] > 0

@@ -19,20 +19,12 @@ import grain
 import numpy as np
 
 from ssd_jax.depth.interpolation import barycentric_interpolate
+from ssd_jax.synthetic import sample_sparse
 
 from .datasets import DataError
 
 log = logging.getLogger(__name__)
 MAX_SKIPS = 16
-
-
-def sample_sparse(valid: np.ndarray, density: float, rng: np.random.Generator) -> np.ndarray:
-    """``round(density * H * W)`` points drawn uniformly among valid GT pixels (at least 2)."""
-    idx = np.flatnonzero(valid)
-    k = int(min(len(idx), max(2, round(density * valid.size))))
-    mask = np.zeros(valid.size, bool)
-    mask[rng.choice(idx, k, replace=False)] = True
-    return mask.reshape(valid.shape)
 
 
 class LoadAugment(grain.transforms.RandomMap):
