@@ -28,15 +28,18 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--src", help="diffusers pipeline folder (vae/, unet/, scheduler/, ...)")
     src.add_argument("--export", metavar="CKPT", help="ssd-jax checkpoint to export as a diffusers-style folder")
     p.add_argument("--out", required=True, help="checkpoint (with --src) or folder (with --export) to write")
-    p.add_argument("--text-embedding", help="empty-prompt embedding .npy [T, D] when DIR has no text_encoder/")
+    p.add_argument("--text-embedding", metavar="FILE.npy",
+                   help="the empty prompt's CLIP embedding, .npy [T, D], for a --src pipeline folder that has no "
+                        "text_encoder/ (convert.make_random writes one: text_embedding.npy)")
     p.add_argument("--prompt-padding", choices=sorted(PADDINGS),
                    help="how the empty prompt is tokenised: do-not-pad (2 tokens, Marigold v1-0's) or max-length "
                         "(77, Marigold-E2E's and SSD's); default: what the folder's model_index.json says it was "
                         "trained with, else max-length")
     p.add_argument("--variant", help="weights variant to read, e.g. fp16")
     p.add_argument("--condition-mask", action="store_true", default=None,
-                   help="a D_C initialised from the VAE takes C x3 + a validity-mask channel (default: C x3, "
-                        "the paper's condition); a conditional_decoder/ folder brings its own")
+                   help="a conditional decoder initialised from the VAE takes the sparse depth x3 + a validity-mask "
+                        "channel (default: the sparse depth x3, the paper's condition); a conditional_decoder/ folder "
+                        "brings its own")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return p

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from safetensors import SafetensorError
 
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.runtime.errors import os_error_line
 
 from . import reference_configs as rc
@@ -131,18 +132,22 @@ def build_parser():
     p.add_argument("--tiny", action="store_true", help="tiny configs instead of the full SD2 VAE + Marigold UNet")
     p.add_argument("--text-encoder", action="store_true",
                    help="write a tiny random CLIP text_encoder/ + tokenizer/ (else text_embedding.npy)")
-    p.add_argument("--conditional-decoder", action="store_true", help="also write a random torch D_C")
+    p.add_argument("--conditional-decoder", action="store_true",
+                   help="also write a random torch conditional decoder (conditional_decoder/)")
     p.add_argument("--marigold", action="store_true",
                    help="a Marigold (v1-0-like) folder: model_index.json names MarigoldDepthPipeline, so convert "
                         "embeds the empty prompt unpadded (2 tokens), as Marigold was trained (else a Marigold-E2E one)")
     p.add_argument("--condition-mask", action="store_true",
-                   help="that D_C takes the 4-channel condition (C x3 + validity mask) instead of the paper's 3")
+                   help="that conditional decoder takes 4 condition channels (sparse depth x3 + validity mask) "
+                        "instead of the paper's 3")
+    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return p
 
 
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
+    setup_logging(args.verbose)
     if args.out.exists() and (not args.out.is_dir() or any(args.out.iterdir())):
         raise SystemExit(f"error: {args.out} exists and is not an empty folder")
     existed = args.out.exists()

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.sizes import format_size, size_arg
 
 
@@ -113,12 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tiny", action="store_true", help="with --make-random: tiny configs instead of the full ones")
     p.add_argument("--size", type=size_arg(8), default="96x64", help="image size WxH, multiples of 8 (default: %(default)s)")
     p.add_argument("--tol", type=float, default=1e-4, help="max |jax - torch| / max |torch| allowed (default: %(default)s)")
+    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return p
 
 
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
+    setup_logging(args.verbose)
     size = args.size
     jax.config.update("jax_default_matmul_precision", "highest")
     folder = args.src

@@ -1,4 +1,4 @@
-"""Marigold's sampling in ssd-jax against diffusers' ``MarigoldDepthPipeline`` at the full configs.
+"""Marigold's sampling in ssd-jax against diffusers' MarigoldDepthPipeline at the full configs.
 
     python -m convert.verify_diffusers_marigold [--workdir DIR] [--tiny]
 
@@ -20,6 +20,8 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from ssd_jax.runtime.cli_logging import setup_logging
 
 CASES = (  # (H, W, processing resolution, members, steps)
     (48, 64, 0, 1, 2),
@@ -94,7 +96,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m convert.verify_diffusers_marigold", description=__doc__.split("\n\n")[0])
     ap.add_argument("--workdir", type=Path, help="keep the folder and checkpoint here (default: a temporary folder)")
     ap.add_argument("--tiny", action="store_true", help="the tiny configs instead (seconds, for a quick check)")
+    ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     args = ap.parse_args(argv)
+    setup_logging(args.verbose)
     tmp = None if args.workdir else Path(tempfile.mkdtemp(prefix="verify_diffusers_marigold_"))
     try:
         rows = run(args.workdir or tmp, args.tiny)

@@ -32,6 +32,7 @@ from ssd_jax import marigold
 from ssd_jax.configs import SchedulerConfig
 from ssd_jax.methods.marigold_dc import MarigoldDC
 from ssd_jax.model import SSDModel
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.sizes import size_arg
 
 from . import reference_configs as rc
@@ -104,7 +105,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tol-run", type=float, default=1e-4, help="bound after the last step and on the depth "
                     "(default: %(default)s)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     args = ap.parse_args(argv)
+    setup_logging(args.verbose)
     size = args.size
     if args.steps < 1:
         raise SystemExit("error: --steps must be >= 1")

@@ -28,6 +28,7 @@ from ssd_jax.configs import SSDConfig, config_from_dict
 from ssd_jax.depth.interpolation import interpolate_batch
 from ssd_jax.model import SSDModel
 from ssd_jax.models.build import param_shapes
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.sizes import format_size, size_arg
 from ssd_jax.variants import EARLY_FUSION, INTERPOLATED, early_params, encoder_of, variants_arg
 
@@ -112,12 +113,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated (default: %(default)s)")
     p.add_argument("--tol-module", type=float, default=1e-5, help="max relative error per module (default: %(default)s)")
     p.add_argument("--tol-run", type=float, default=1e-4, help="max relative error of the depth (default: %(default)s)")
+    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return p
 
 
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
+    setup_logging(args.verbose)
     size = args.size
     names = args.variants
     jax.config.update("jax_default_matmul_precision", "highest")

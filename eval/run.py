@@ -72,13 +72,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--limit", type=int, help="only the first M images (sorted by name)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
                     help="compute dtype of the checkpoint (default: %(default)s)")
-    ap.add_argument("--name", help="method name in the tables (default: <method>:<checkpoint folder>, or interpolation)")
+    ap.add_argument("--name", help="method name in the tables (default: what ran, e.g. 'Marigold-SSD (demo/export)' or "
+                         "'barycentric interpolation')")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return ap
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, restart_for_cpu: bool = False) -> int:
+    """``restart_for_cpu``: the command-line entry point's (``cpu_process``), once the command line is checked."""
     ap = build_parser()
     args = ap.parse_args(argv)
     setup_logging(args.verbose)
@@ -97,6 +99,8 @@ def main(argv=None) -> int:
                       sampling)
     try:
         check_apart({"--out": args.out}, {"--data": args.data, "--checkpoint": args.checkpoint}, EvalError)
+        if restart_for_cpu:
+            cpu_process.reexec_with_cpu_settings(differentiates=methods.differentiates(args.method), verbose=args.verbose)
         with exclusive(args.out, "eval.run"):
             summary = run(req)
     except (EvalError, LockedError) as e:
@@ -109,6 +113,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    method = build_parser().parse_known_args()[0].method
-    cpu_process.reexec_with_cpu_settings(differentiates=methods.differentiates(method))
-    sys.exit(main())
+    sys.exit(main(restart_for_cpu=True))

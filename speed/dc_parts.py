@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax.runtime import cpu_process
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.sizes import format_size, size_arg
 
 from . import host
@@ -112,14 +113,20 @@ def time_parts(unet: str, size: tuple[int, int], repeats: int) -> dict[str, floa
     return out
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m speed.dc_parts", description=__doc__.split("\n")[0])
     ap.add_argument("--unet", choices=["full", "half", "tiny"], default="full",
                     help="the model configs (tiny: a smoke run; default: %(default)s)")
     ap.add_argument("--size", type=size_arg(8), default="256x192", help="image WxH, multiples of 8 (default: %(default)s)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per part (default: %(default)s)")
     ap.add_argument("--json", type=Path, help="also write the figures here")
-    args = ap.parse_args(argv)
+    ap.add_argument("--verbose", action="store_true", help="also each CPU setting applied, and third-party INFO logs")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
     size = args.size
     if args.repeats < 1:
         raise SystemExit("error: --repeats must be >= 1")
@@ -133,5 +140,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(differentiates=True)  # as Marigold-DC: XLA's defaults
+    verbose = build_parser().parse_known_args()[0].verbose  # --help has answered by now, before any re-run
+    cpu_process.reexec_with_cpu_settings(differentiates=True, verbose=verbose)  # as Marigold-DC: XLA's defaults
     sys.exit(main())

@@ -47,6 +47,7 @@ from pathlib import Path
 
 from ssd_jax.methods import differentiates as method_differentiates
 from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.sizes import size_arg, sizes_arg
 
 from . import host, workers
@@ -367,12 +368,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="conv algorithm (ssd_jax.ops.conv_dispatch; auto: Winograd F(4x4,3x3) for large fp32 convs "
                          "on CPU; default: %(default)s)")
     ap.add_argument("--json", type=Path, default=Path("timing.json"), help="the report to write (default: %(default)s)")
+    ap.add_argument("--verbose", action="store_true", help="also each CPU setting applied, and third-party INFO logs")
     return ap
 
 
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    setup_logging(args.verbose)
 
     if args.compile_probe:
         from ssd_jax.ops import conv_dispatch
@@ -537,5 +540,5 @@ def benchmark(args, jax_worker, torch_worker, env: dict) -> None:
 if __name__ == "__main__":
     known = build_parser().parse_known_args()[0]
     differentiates = known.train or any(method_differentiates(m) for m in known.methods.split(","))
-    cpu_process.reexec_with_cpu_settings(differentiates=differentiates)
+    cpu_process.reexec_with_cpu_settings(differentiates=differentiates, verbose=known.verbose)
     sys.exit(main())

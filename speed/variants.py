@@ -1,4 +1,4 @@
-"""The train step of each fusion variant (``ssd_jax.variants``) against late fusion's, JAX, one process.
+"""The train step of each fusion variant against late fusion's, JAX, one process.
 
     python -m speed.variants                          # SD2 VAE + half-width Marigold UNet, 128x128, fp32
     python -m speed.variants --unet full --size 128x128 --repeats 3
@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ssd_jax.runtime import cpu_process
+from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.sizes import format_size, size_arg
 from ssd_jax.variants import variants_arg
 
@@ -87,12 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variants", type=variants_arg(), default=",".join(VARIANTS),
                    help="comma-separated; late fusion is timed first and last (default: all of them)")
     p.add_argument("--json", type=Path, help="write the rows here")
+    p.add_argument("--verbose", action="store_true", help="also each CPU setting applied, and third-party INFO logs")
     return p
 
 
 def main(argv=None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
+    setup_logging(args.verbose)
 
     size = args.size
     names = args.variants
@@ -114,5 +117,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(differentiates=True)  # training steps: XLA's defaults, as train.run
+    verbose = build_parser().parse_known_args()[0].verbose  # --help has answered by now, before any re-run
+    cpu_process.reexec_with_cpu_settings(differentiates=True, verbose=verbose)  # training steps: XLA's defaults
     sys.exit(main())

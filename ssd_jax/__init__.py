@@ -14,6 +14,13 @@ optimizer), ``runtime/`` (compile cache, CPU process settings, logging); ``synth
 demo's scenes.
 """
 
+from importlib import metadata as _metadata
+
+try:
+    __version__ = _metadata.version("ssd-jax")
+except _metadata.PackageNotFoundError:  # run from a source tree that pip has not installed
+    __version__ = "0+unknown"
+
 from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .configs import ConfigError, SchedulerConfig, SSDConfig, UNetConfig, VAEConfig, config_from_dict, load_config
 from .model import SSDModel
@@ -21,6 +28,6 @@ from .models.unet import UNet2DConditionModel
 from .models.vae import AutoencoderKL
 from .pipeline import InputError, Pipeline, Prediction
 
-__all__ = ["AutoencoderKL", "CheckpointError", "ConfigError", "InputError", "Pipeline", "Prediction", "SSDConfig",
+__all__ = ["__version__", "AutoencoderKL", "CheckpointError", "ConfigError", "InputError", "Pipeline", "Prediction", "SSDConfig",
            "SSDModel", "SchedulerConfig", "UNet2DConditionModel", "UNetConfig", "VAEConfig", "config_from_dict",
            "load_checkpoint", "load_config", "save_checkpoint"]

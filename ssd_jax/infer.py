@@ -1,7 +1,8 @@
 """Dense metric depth from an RGB image and a sparse depth map.
 
     python -m ssd_jax.infer --checkpoint CKPT --image IMG.png --sparse SPARSE.npy --out DEPTH.npy
-        [--processing-resolution N] [--vis DEPTH.png] [--dtype float32|bfloat16]
+        [--gt GT.npy] [--processing-resolution N] [--vis DEPTH.png [--vis-range MIN,MAX] [--vis-points]]
+        [--dtype float32|bfloat16]
         [--method ssd|e2e-ls|marigold-ls|marigold-optim|marigold-dc [--steps N] [--ensemble E] [--seed S]
          [--ensembling marigold|points]]
 
@@ -12,7 +13,8 @@ existing one needs ``--force`` (or, folder mode, ``--skip-existing`` to continue
 missing outputs are written, an existing one is never replaced). Outputs
 are written whole or not at all (a temporary file, renamed).
 SPARSE is ``[H, W]`` float metres, 0 where missing; the output is float32 ``[H, W]`` metres at
-the image's resolution.
+the image's resolution. ``--gt`` (a file, or a folder of ``name.npy``, same format): also print
+MAE and RMSE against it (metres, over GT > 0).
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ def _pairs(image: Path, sparse: Path, out: Path, vis: Path | None) -> list[tuple
     if image.is_dir():
         if not sparse.is_dir():
             raise UsageError(f"--image is a folder, so --sparse must be one too ({sparse} is not)")
+        if vis is not None and vis.exists() and not vis.is_dir():
+            raise UsageError(f"--image is a folder, so --vis must be one too ({vis} is a file)")
         if out.exists() and not out.is_dir():
             raise UsageError(f"--image is a folder, so --out must be one too ({out} is a file)")
         images = sorted(p for p in image.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -117,14 +121,62 @@ def _save_atomic(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def _metres_range(text: str) -> tuple[float, float]:
+    """``"0.5,10"`` -> (0.5, 10.0) metres, MIN < MAX."""
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX in metres, e.g. 0.5,10; got {text!r}") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+        raise argparse.ArgumentTypeError(f"expected finite MIN < MAX, got {text!r}")
+    return lo, hi
+
+
+def _gt_for(gt: Path | None, image: Path, folder_mode: bool) -> Path | None:
+    return None if gt is None else (gt / f"{image.stem}.npy" if folder_mode else gt)
+
+
+def _check_gt(gt_path: Path, hw: tuple[int, int]) -> np.ndarray:
+    """The GT array, if it is numbers on the image's ``(H, W)`` grid; else InputError naming the file."""
+    from .pipeline import InputError
+    from .runtime.reading import read_npy
+
+    gt = read_npy(gt_path, InputError, "GT")
+    if gt.shape != tuple(hw) or not np.issubdtype(gt.dtype, np.number):
+        raise InputError(f"GT {gt_path} is {gt.dtype} {list(gt.shape)}, not numbers [H, W] on the image's grid "
+                         f"{list(hw)}")
+    return gt
+
+
+def _score(gt_path: Path, depth: np.ndarray) -> tuple[float, float, float, float]:
+    """(MAE, RMSE, GT min, GT max) in metres over GT > 0; a bad GT file raises InputError naming it."""
+    from .depth.metrics import mae_rmse
+    from .pipeline import InputError
+
+    gt = _check_gt(gt_path, depth.shape)
+    gt = np.where(np.isfinite(gt), gt, 0.0).astype(np.float64)
+    mae, rmse, n = mae_rmse(depth, gt)
+    if n == 0:
+        raise InputError(f"GT {gt_path} has no valid (> 0) pixel")
+    return mae, rmse, float(gt[gt > 0].min()), float(gt.max())
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m ssd_jax.infer", description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", required=True, type=Path, help="an ssd-jax inference checkpoint (python -m convert)")
     p.add_argument("--image", required=True, type=Path, help="image file or folder")
     p.add_argument("--sparse", required=True, type=Path, help=".npy [H, W] metres (0 = missing), or folder")
     p.add_argument("--out", required=True, type=Path, help="output .npy, or folder")
-    p.add_argument("--processing-resolution", type=int, default=768, help="longer side (0 = native); default 768")
-    p.add_argument("--vis", type=Path, help="colour-mapped depth PNG (or folder)")
+    p.add_argument("--gt", type=Path, help="optional ground truth, .npy [H, W] metres (0 = missing), or folder: "
+                                           "prints MAE and RMSE against it")
+    p.add_argument("--processing-resolution", type=int,
+                   help="longer side the network sees, pixels (0 = native); default: the one the checkpoint was "
+                        "trained at when it records one (train.run's demo: 64), else 768 (Marigold's)")
+    p.add_argument("--vis", type=Path, help="a picture of the depth with a colour bar in metres, .png (or folder)")
+    p.add_argument("--vis-range", type=_metres_range, metavar="MIN,MAX",
+                   help="--vis: a fixed colour range in metres, so that pictures compare (default: each picture's "
+                        "2nd..98th percentile)")
+    p.add_argument("--vis-points", action="store_true", help="--vis: overlay the sparse points")
     p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
                    help="compute dtype; params stay float32 (default: %(default)s; bfloat16 belongs to GPUs)")
     p.add_argument("--method", choices=methods.names(), default="ssd",
@@ -146,18 +198,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, restart_for_cpu: bool = False) -> int:
+    """``restart_for_cpu``: the command-line entry point's (``cpu_process``), once the command line is checked."""
     p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose, "%(levelname)s: %(message)s")
-
-    from .runtime import compile_cache
-
-    compile_cache.enable()
     from .pipeline import InputError
 
     try:
-        if args.processing_resolution < 0:
+        if args.processing_resolution is not None and args.processing_resolution < 0:
             raise UsageError(f"--processing-resolution must be >= 0 (0 = native), got {args.processing_resolution}")
         from .pipeline import Sampling
 
@@ -166,11 +215,20 @@ def main(argv=None) -> int:
         except InputError as e:
             raise UsageError(f"--{e}") from None
         pairs = _pairs(args.image, args.sparse, args.out, args.vis)
-        inputs = [args.checkpoint, args.image, args.sparse]
+        if args.gt is not None and args.image.is_dir() != args.gt.is_dir():
+            raise UsageError(f"--gt {args.gt} must be a {'folder' if args.image.is_dir() else 'file'}, as --image is")
+        if (args.vis_range or args.vis_points) and args.vis is None:
+            raise UsageError("--vis-range and --vis-points shape the --vis picture: give --vis too")
+        inputs = [args.checkpoint, args.image, args.sparse, *([args.gt] if args.gt else [])]
         _check_outputs(pairs, inputs, args.force, args.skip_existing)  # before the lock: a refusal writes nothing
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if restart_for_cpu:  # after the checks: --help and a refused command line answer before any re-run
+        cpu_process.reexec_with_cpu_settings(differentiates=methods.differentiates(args.method), verbose=args.verbose)
+    from .runtime import compile_cache
+
+    compile_cache.enable()
     from .runtime.locks import LockedError, exclusive
 
     target = args.out if args.image.is_dir() else pairs[0][2]  # the file written: --out x and x.npy are one
@@ -193,7 +251,7 @@ def _run(args, pairs, inputs, sampling) -> int:
     from .checkpoint import CheckpointError
     from .configs import ConfigError
     from .depth.visualize import save_depth_png
-    from .pipeline import InputError, Pipeline
+    from .pipeline import InputError, Pipeline, prepare_sparse
 
     try:
         todo = _check_outputs(pairs, inputs, args.force, args.skip_existing)  # again: the outputs as they are now
@@ -209,7 +267,10 @@ def _run(args, pairs, inputs, sampling) -> int:
 
         image, sparse = todo[0][:2]
         try:
-            prepare_sparse(sparse, prepare_image(image).shape[:2])
+            hw = prepare_image(image).shape[:2]
+            prepare_sparse(sparse, hw)
+            if args.gt is not None:
+                _check_gt(args.gt, hw)
         except InputError as e:
             print(f"error: {image}: {e}", file=sys.stderr)
             return 2
@@ -221,20 +282,33 @@ def _run(args, pairs, inputs, sampling) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     failed: list[str] = []
+    scores: list[tuple[float, float]] = []
+    folder_mode = args.image.is_dir()
+    if folder_mode:
+        print(f"{pipe.method} at processing resolution {pipe.processing_resolution or 'native'}: "
+              f"{len(todo)} sample(s) to {args.out}")
     for image, sparse, out, vis in todo:
         t0 = time.perf_counter()
         try:
             depth = pipe(image, sparse)
+            gt = _gt_for(args.gt, image, folder_mode)
+            score = _score(gt, depth) if gt is not None else None
         except InputError as e:
             print(f"error: {image}: {e}", file=sys.stderr)
             failed.append(image.name)
             continue
+        seconds, compiled = time.perf_counter() - t0, pipe.last_call_compiled
         if not np.all(np.isfinite(depth)):
             print(f"error: {image}: the prediction has {int((~np.isfinite(depth)).sum())} non-finite pixel(s); "
                   "nothing written", file=sys.stderr)
             failed.append(image.name)
             continue
-        writes = [(o, w) for o, w in ((out, _write_npy), (vis, save_depth_png)) if o is not None]
+        points = prepare_sparse(sparse, depth.shape)[0] if args.vis_points and vis is not None else None
+
+        def picture(path, depth, points=points):
+            save_depth_png(path, depth, value_range=args.vis_range, points=points)
+
+        writes = [(o, w) for o, w in ((out, _write_npy), (vis, picture)) if o is not None]
         existing = [o for o, _ in writes if o.exists()]
         if existing and args.skip_existing and not args.force:  # a sample left half-done: only what is missing
             writes = [(o, w) for o, w in writes if o not in existing]
@@ -250,15 +324,22 @@ def _run(args, pairs, inputs, sampling) -> int:
             print(f"error: {image}: could not write {o} ({e.strerror or e})", file=sys.stderr)
             failed.append(image.name)
             continue
+        timing = f"{seconds:.2f} s, including compilation" if compiled else f"{seconds:.2f} s"
+        against = ""
+        if score is not None:
+            scores.append(score[:2])
+            against = f"; against GT ({score[2]:.2f}..{score[3]:.2f} m): MAE {score[0]:.3f} m, RMSE {score[1]:.3f} m"
         print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "
-              f"-> {out} ({time.perf_counter() - t0:.2f} s)")
+              f"-> {out} ({timing}){against}")
     if failed:
         shown = ", ".join(failed[:10]) + (f", and {len(failed) - 10} more" if len(failed) > 10 else "")
         print(f"{len(failed)} of {len(todo)} sample(s) failed: {shown} (the reasons are above)", file=sys.stderr)
+    if folder_mode:
+        mean = (f"; mean over them against GT: MAE {np.mean([m for m, _ in scores]):.3f} m, "
+                f"RMSE {np.mean([r for _, r in scores]):.3f} m" if scores else "")
+        print(f"{len(todo) - len(failed)} of {len(todo)} sample(s) written to {args.out}{mean}")
     return 1 if failed else 0
 
 
 if __name__ == "__main__":
-    method = build_parser().parse_known_args()[0].method
-    cpu_process.reexec_with_cpu_settings(differentiates=methods.differentiates(method))
-    sys.exit(main())
+    sys.exit(main(restart_for_cpu=True))

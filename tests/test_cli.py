@@ -44,3 +44,58 @@ def test_every_option_says_what_it_does_and_its_default(name):
         elif a.default not in (None, False, [], argparse.SUPPRESS) and not a.required and "default" not in a.help:
             problems.append(f"{opt}: its default {a.default!r} is not in the help")
     assert not problems, problems
+
+
+HELP_ONLY = ["convert.verify_marigold", "convert.verify_diffusers_marigold", "speed.dc_parts"]  # parsers built in main
+
+
+def _without_cpu_settings() -> dict:
+    """This environment as a user's shell has it: none of the settings the tools re-run for."""
+    import os
+
+    from ssd_jax.runtime import host_malloc, xla_cpu_flags
+
+    drop = ("GLIBC_TUNABLES", host_malloc.OPT_OUT, xla_cpu_flags.OPT_OUT)
+    return {k: v for k, v in os.environ.items() if k not in drop}
+
+
+@pytest.mark.parametrize("name", CLIS + HELP_ONLY)
+def test_help_answers_at_once_without_a_rerun_or_internal_names(name):
+    import subprocess
+    import sys
+    import time
+
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", name.removesuffix(".__main__"), "--help"], capture_output=True, text=True,
+                       env=_without_cpu_settings(), timeout=120)
+    assert r.returncode == 0 and r.stderr == "", r.stderr  # no "restarting" line: --help re-runs nothing
+    assert "--verbose" in r.stdout  # every tool has it
+    assert "``" not in r.stdout and ".py" not in r.stdout.replace("python -m", ""), r.stdout  # no internal references
+    assert time.perf_counter() - t0 < 90  # imports only (torch for convert.*), on a busy 2-core machine
+
+
+def test_a_refused_command_line_answers_before_any_rerun_or_jax_start(tmp_path):
+    import subprocess
+    import sys
+
+    import numpy as np
+    from PIL import Image
+
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "img.png")
+    np.save(tmp_path / "sparse.npy", np.ones((8, 8), np.float32))
+    (tmp_path / "depth.npy").write_bytes(b"the user's")
+    (tmp_path / "ckpt").mkdir()
+    (tmp_path / "workdir").mkdir()
+    (tmp_path / "workdir" / "notes.txt").write_text("mine")
+    commands = {"ssd_jax.infer": ["--checkpoint", "ckpt", "--image", "img.png", "--sparse", "sparse.npy", "--out", "depth.npy"],
+                "train.run": ["--workdir", "workdir"]}
+    for name, args in commands.items():
+        probe = (f"import runpy, sys; sys.argv = ['{name}', *{args!r}]\n"
+                 f"try:\n    runpy.run_module('{name}', run_name='__main__')\n"
+                 f"finally:\n    from jax._src import xla_bridge\n    print('backends', len(xla_bridge._backends))")
+        r = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                           env=_without_cpu_settings(), timeout=120)
+        assert r.returncode == 2, r.stderr
+        assert "pass --force" in r.stderr and "restarting" not in r.stderr and "ssd-jax:" not in r.stderr, r.stderr
+        assert "backends 0" in r.stdout  # answered before JAX started a backend
+    assert (tmp_path / "depth.npy").read_bytes() == b"the user's"

@@ -46,7 +46,8 @@ def test_convert_then_infer_end_to_end_repeatable(setup, tmp_path):
     assert a.shape == (30, 45) and a.dtype == np.float32 and np.all(np.isfinite(a))
     np.testing.assert_array_equal(a, b)
     vis = np.asarray(Image.open(tmp_path / "run0.png"))
-    assert vis.shape == (30, 45, 3) and vis.dtype == np.uint8
+    # A figure: the 45x30 map upscaled 9x (256 px or more on its short side) and its colour bar.
+    assert vis.shape[0] >= 30 * 9 and vis.shape[1] > 45 * 9 + 60 and vis.dtype == np.uint8
 
 
 def test_infer_folder_mode(setup, tmp_path):
@@ -565,3 +566,36 @@ def test_a_damaged_checkpoint_is_named_wherever_it_is_loaded(setup, tmp_path, ca
                            "--out", str(tmp_path / "o.npy")]) == 2
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err
+
+
+def test_infer_scores_against_gt_says_what_its_time_includes_and_counts_what_it_wrote(setup, tmp_path, capsys):
+    from ssd_jax.depth.metrics import mae_rmse
+
+    d = setup
+    (tmp_path / "gt").mkdir()
+    rng = np.random.default_rng(5)
+    gts = {}
+    for name, (h, w) in {"a": (30, 45), "b": (37, 29)}.items():
+        gts[name] = np.where(rng.uniform(size=(h, w)) < 0.9, rng.uniform(1, 8, (h, w)), 0).astype(np.float32)
+        np.save(tmp_path / "gt" / f"{name}.npy", gts[name])
+    args = ["--checkpoint", str(d / "ckpt"), "--processing-resolution", "32"]
+    assert infer_main([*args, "--image", str(d / "imgs"), "--sparse", str(d / "sparse"), "--gt", str(tmp_path / "gt"),
+                       "--out", str(tmp_path / "out")]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    scores = [mae_rmse(np.load(tmp_path / "out" / f"{n}.npy"), gts[n])[:2] for n in ("a", "b")]
+    for line, name, (mae, rmse) in zip(lines[1:3], ("a", "b"), scores):
+        assert line.startswith(f"{name}.png: ") and f"MAE {mae:.3f} m, RMSE {rmse:.3f} m" in line
+        assert f"against GT ({gts[name][gts[name] > 0].min():.2f}..{gts[name].max():.2f} m)" in line
+    assert "including compilation" in lines[1] and "including compilation" in lines[2]  # two image sizes: two compiles
+    assert lines[-1] == (f"2 of 2 sample(s) written to {tmp_path / 'out'}; mean over them against GT: "
+                         f"MAE {np.mean([s[0] for s in scores]):.3f} m, RMSE {np.mean([s[1] for s in scores]):.3f} m")
+    one = [*args, "--image", str(d / "imgs" / "a.png"), "--sparse", str(d / "sparse" / "a.npy")]
+    np.save(tmp_path / "wrong.npy", np.ones((5, 5), np.float32))
+    assert infer_main([*one, "--gt", str(tmp_path / "wrong.npy"), "--out", str(tmp_path / "x.npy")]) == 2  # before the model
+    assert f"GT {tmp_path / 'wrong.npy'} is float32 [5, 5], not numbers [H, W] on the image's grid [30, 45]" in \
+        capsys.readouterr().err
+    assert not (tmp_path / "x.npy").exists()
+    assert infer_main([*one, "--gt", str(tmp_path / "gt"), "--out", str(tmp_path / "x.npy")]) == 2
+    assert "must be a file, as --image is" in capsys.readouterr().err
+    assert infer_main([*one, "--vis-points", "--out", str(tmp_path / "x.npy")]) == 2
+    assert "give --vis too" in capsys.readouterr().err

@@ -9,6 +9,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ssd_jax.runtime import cpu_process, host_malloc, xla_cpu_flags
@@ -54,7 +55,7 @@ PROBE = textwrap.dedent("""
     import jax, jax.numpy as jnp  # imported, as by the entry points, but no backend started yet
     from ssd_jax.runtime import cpu_process
     print(json.dumps({"pid": os.getpid(), "tunables": os.environ.get("GLIBC_TUNABLES")}), flush=True)
-    cpu_process.reexec_with_cpu_settings()
+    cpu_process.reexec_with_cpu_settings(verbose="--verbose" in sys.argv)
     f = jax.jit(lambda y, w: jnp.sum((y.T + 1.0) @ w))
     y, w = jnp.ones((4096, 4096)), jnp.ones((4096, 2))
     compiled = f.lower(y, w).compile()
@@ -71,13 +72,13 @@ PROBE = textwrap.dedent("""
 """)
 
 
-def _probe(tmp_path, **env):
+def _probe(tmp_path, *args, **env):
     script = tmp_path / "probe.py"
     script.write_text(PROBE)
     environ = {k: v for k, v in os.environ.items()
                if k not in ("GLIBC_TUNABLES", host_malloc.OPT_OUT, "XLA_FLAGS", xla_cpu_flags.OPT_OUT)}
     environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **env)
-    run = subprocess.run([sys.executable, str(script), "--an", "argument"], env=environ, capture_output=True,
+    run = subprocess.run([sys.executable, str(script), "--an", "argument", *args], env=environ, capture_output=True,
                          text=True, timeout=300, check=False)
     assert run.returncode == 0, run.stderr[-3000:]
     lines = [json.loads(line) for line in run.stdout.strip().splitlines()]
@@ -90,11 +91,12 @@ def test_reexec_keeps_the_heap_and_stops_the_page_faults(tmp_path):
     (parent, child, kept), stderr = _probe(tmp_path)
     # The same process (exec, not a child) with the tunables, its arguments kept.
     assert parent["tunables"] is None and parent["pid"] == child["pid"] == kept["pid"]
-    assert "re-running with GLIBC_TUNABLES=" in stderr and host_malloc.OPT_OUT in stderr
+    ours = [line for line in stderr.splitlines() if line.startswith("ssd-jax:")]
+    assert len(ours) == 1 and "restarting once" in ours[0] and host_malloc.OPT_OUT in ours[0] and len(ours[0]) < 120
     assert kept["tunables"].startswith(host_malloc.TUNABLES) and kept["argv"] == ["--an", "argument"]
     assert kept["temp_pages"] >= 16384  # the 64 MB temporary
     (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})  # XLA_FLAGS only: set in-process
-    assert default["tunables"] is None and "re-running" not in stderr
+    assert default["tunables"] is None and "restarting" not in stderr
     # glibc's default faults the temporary in on every call; the kept heap reuses it.
     assert min(default["faults"][1:]) > default["temp_pages"] // 2
     assert max(kept["faults"][1:]) < kept["temp_pages"] // 20
@@ -123,11 +125,13 @@ def test_cpu_environment_adds_each_missing_setting_once():
 
 
 def test_the_ynn_flags_leave_ynnpack_no_dot_or_reduce(tmp_path):
-    (first, kept), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})  # no re-run: set in this process
-    assert "using XLA_FLAGS+=" in stderr and "re-running" not in stderr and first["pid"] == kept["pid"]
+    (first, kept), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1"})  # no re-run: set in this process, silently
+    assert "ssd-jax:" not in stderr and first["pid"] == kept["pid"]
+    (_, verbose), stderr = _probe(tmp_path, "--verbose", **{host_malloc.OPT_OUT: "1"})  # --verbose names it
+    assert "ssd-jax: using XLA_FLAGS+=" in stderr and "re-running" not in stderr
     assert xla_cpu_flags.SETTING in kept["xla_flags"] and kept["ynn_fusions"] == 0  # and XLA took it
     (_, default), stderr = _probe(tmp_path, **{host_malloc.OPT_OUT: "1", xla_cpu_flags.OPT_OUT: "1"})
-    assert "re-running" not in stderr and default["xla_flags"] is None
+    assert "restarting" not in stderr and default["xla_flags"] is None
     assert default["ynn_fusions"] >= 1  # XLA's default hands YNNPACK the dot and the sum
 
 
@@ -149,12 +153,17 @@ def test_differentiating_processes_keep_xla_defaults():
     ("speed.timing", ["--train"], False),
 ])
 def test_entry_points_set_the_ynn_flags_unless_they_differentiate(tmp_path, module, args, flags):
-    """Each entry point decides from its own command line, before JAX starts (here it then fails
-    on a missing input or a bad option value, after the decision)."""
+    """Each entry point decides from its own command line, once it is checked and before JAX starts
+    (here it then fails on a missing checkpoint or dataset, or a bad option value, after the
+    decision); ``--verbose`` names what it set."""
+    from PIL import Image
+
     missing = str(tmp_path / "missing")
-    rest = {"ssd_jax.infer": ["--checkpoint", missing, "--image", missing, "--sparse", missing, "--out", missing],
-            "eval.run": ["--data", missing, "--out", missing],
-            "speed.timing": ["--dc-steps", "0"]}[module]
+    Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "img.png")
+    np.save(tmp_path / "sparse.npy", np.ones((8, 8), np.float32))
+    rest = {"ssd_jax.infer": ["--checkpoint", missing, "--image", "img.png", "--sparse", "sparse.npy", "--out", "d.npy"],
+            "eval.run": ["--data", missing, "--out", str(tmp_path / "out")],
+            "speed.timing": ["--dc-steps", "0"]}[module] + ["--verbose"]
     environ = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", xla_cpu_flags.OPT_OUT)}
     environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT), **{host_malloc.OPT_OUT: "1"})
     run = subprocess.run([sys.executable, "-m", module, *args, *rest], env=environ, capture_output=True, text=True,

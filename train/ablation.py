@@ -135,15 +135,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, restart_for_cpu: bool = False) -> int:
+    """``restart_for_cpu``: the command-line entry point's (``cpu_process``), once the command line is checked."""
     try:
-        return _main(argv)
+        return _main(argv, restart_for_cpu)
     except OSError as e:  # an unwritable or full --out
         print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
 
 
-def _main(argv=None) -> int:
+def _main(argv, restart_for_cpu: bool) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose)
@@ -161,6 +162,8 @@ def _main(argv=None) -> int:
     except ValueError as e:  # WorkdirError included
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if restart_for_cpu:
+        cpu_process.reexec_with_cpu_settings(differentiates=True, verbose=args.verbose)  # as train.run: the kept heap
     compile_cache.enable()
     results = {}
     for variant in names:
@@ -186,5 +189,4 @@ def _main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(differentiates=True)  # as train.run: the kept heap only
-    sys.exit(main())
+    sys.exit(main(restart_for_cpu=True))

@@ -29,22 +29,59 @@ from ssd_jax.runtime.paths import check_apart
 from .checkpointing import TrainCheckpointError
 from .config import PRESETS, apply_overrides
 from .data.datasets import DataError
-from .loop import Stopped, WorkdirError, run
+from .loop import Stopped, WorkdirError, claim_workdir, run
+
+SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "room"  # held-out scene 0 of the demo's scenes
 
 
-def print_summary(s: dict) -> None:
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory when it lies below it, for a command to copy."""
+    try:
+        return str(Path(path).resolve().relative_to(Path.cwd()))
+    except ValueError:
+        return str(path)
+
+
+def print_summary(s: dict, cfg=None) -> None:
+    """The run's summary (its scores in metres beside the held-out GT's range), then what to run next."""
     def fmt(d):
         return f"MAE {d['mae']:.3f} m, RMSE {d['rmse']:.3f} m" if d else "n/a"
 
     print("---- summary ----")
     if s.get("loss_first") is not None:
         print(f"loss: first step {s['loss_first']:.4f} -> last 10 steps {s['loss_last_10']:.4f}")
-    if s.get("final"):
+    final = s.get("final")
+    if final:
+        if final.get("gt_min") is not None:
+            scenes = f"{s['eval_scenes']} " if s.get("eval_scenes") else ""
+            print(f"held-out: {scenes}scenes, GT depth {final['gt_min']:.2f}..{final['gt_max']:.2f} m "
+                  f"(mean {final['gt_mean']:.2f} m), 1% of the pixels as points")
         print(f"held-out, at init:              {fmt(s.get('init', {}))}")
-        print(f"held-out, trained:              {fmt(s['final'])}")
+        print(f"held-out, trained:              {fmt(final)}")
         print(f"held-out, trained, no condition: {fmt(s.get('final_zero_condition', {}))}")
-        print(f"held-out, barycentric interp.:  MAE {s['final']['interp_mae']:.3f} m, RMSE {s['final']['interp_rmse']:.3f} m")
-    print(f"inference checkpoint: {s['export']}")
+        print(f"held-out, barycentric interp.:  MAE {final['interp_mae']:.3f} m, RMSE {final['interp_rmse']:.3f} m")
+    resolution = f" (it processes at {s['processing_resolution']} px, as trained)" if s.get("processing_resolution") else ""
+    print(f"inference checkpoint: {_shown(Path(s['export']))}{resolution}")
+    if cfg is not None and cfg.data == "synthetic":
+        _print_next_steps(s, cfg)
+
+
+def _print_next_steps(s: dict, cfg) -> None:
+    export = _shown(Path(s["export"]))
+    ours = cfg.seed == 0 and tuple(cfg.synthetic_size) == (64, 64)  # the sample is scene 0 of these held-out scenes
+    if SAMPLE.is_dir():
+        sample = _shown(SAMPLE)
+        scene0 = (s.get("final") or {}).get("maes", [None])[0] if ours else None
+        said = f" (its MAE in the summary above: {scene0:.3f} m)" if scene0 is not None else ""
+        print(f"next: the export on the sample {sample}, held-out scene 0{said}:")
+        print(f"  python -m ssd_jax.infer --checkpoint {export} --image {sample}/image.png --sparse {sample}/sparse.npy "
+              f"--gt {sample}/gt.npy --out runs/room_depth.npy --vis runs/room_depth.png --vis-points")
+    size = f" --size {cfg.synthetic_size[1]}x{cfg.synthetic_size[0]}" if tuple(cfg.synthetic_size) != (64, 64) else ""
+    seed = f" --seed {cfg.seed}" if cfg.seed else ""
+    print(f"and on all {cfg.synthetic_eval_scenes} held-out scenes with the evaluation tools (pip install -e \".[eval]\"):")
+    print(f"  python -m eval.prepare --dataset synthetic --count {cfg.synthetic_eval_scenes}{size}{seed} "
+          f"--out data/demo_synthetic && python -m eval.run --data data/demo_synthetic --checkpoint {export} "
+          f"--out results/demo_synthetic")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="write into a --workdir that holds files train.run did not write (its outputs there are "
                         "replaced; other files stay)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (the same as progress=false)")
     p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return p
 
@@ -80,23 +118,23 @@ def _raise_signalled(signum, frame):
     raise _Signalled(signum)
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, restart_for_cpu: bool = False) -> int:
+    """``restart_for_cpu``: the command-line entry point's (``cpu_process``), once the command line is checked."""
     before = signal.signal(signal.SIGTERM, _raise_signalled)  # the training loop defers it to a step boundary
     try:
-        return _main(argv)
+        return _main(argv, restart_for_cpu)
     finally:
         signal.signal(signal.SIGTERM, before)
 
 
-def _main(argv=None) -> int:
+def _main(argv, restart_for_cpu: bool) -> int:
     p = build_parser()
     args = p.parse_args(argv)
     setup_logging(args.verbose)
-    if args.distributed:
-        jax.distributed.initialize()
-    compile_cache.enable()
     cfg = PRESETS[args.config]
     extra = [f"{k}={v}" for k, v in (("init", args.init), ("hypersim", args.hypersim), ("vkitti", args.vkitti)) if v]
+    if args.no_progress:
+        extra.append("progress=false")
     try:
         cfg = apply_overrides(cfg, extra + args.overrides)
     except ValueError as e:
@@ -105,6 +143,16 @@ def _main(argv=None) -> int:
     try:
         check_apart({"--workdir": workdir}, {"--init": cfg.init or None, "--hypersim": cfg.hypersim or None,
                                              "--vkitti": cfg.vkitti or None}, WorkdirError)
+        claim_workdir(workdir.resolve(), args.force)  # a refusal answers before any re-run or JAX start (writes nothing)
+    except WorkdirError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if restart_for_cpu:
+        cpu_process.reexec_with_cpu_settings(differentiates=True, verbose=args.verbose)  # training: the kept heap only
+    if args.distributed:
+        jax.distributed.initialize()
+    compile_cache.enable()
+    try:
         summary = run(cfg, workdir, args.redo_final, args.force)
     except Stopped as e:
         print(str(e), flush=True)
@@ -120,10 +168,9 @@ def _main(argv=None) -> int:
     except OSError as e:  # an unwritable or full workdir outside a checkpoint save
         print(f"error: {os_error_line(e)}", file=sys.stderr)
         return 2
-    print_summary(summary)
+    print_summary(summary, cfg)
     return 0
 
 
 if __name__ == "__main__":
-    cpu_process.reexec_with_cpu_settings(differentiates=True)  # training: the kept heap only
-    sys.exit(main())
+    sys.exit(main(restart_for_cpu=True))

@@ -38,23 +38,29 @@ def _jax_backend_started() -> bool:
     return bool(getattr(bridge, "_backends", None))
 
 
-def reexec_with_cpu_settings(*, differentiates: bool = False) -> None:
-    """At a command-line entry point's start (``if __name__ == "__main__"``, never in a library
-    call): apply the missing CPU settings. ``XLA_FLAGS`` alone is set in this process (JAX has not
-    started its backend yet); the kept heap needs a re-run of this same command line, which then
-    gets both. ``differentiates``: the process runs backward passes (training, Marigold-DC), which
-    the YNNPACK flags slow down (``xla_cpu_flags``), so it keeps XLA's. Before a re-run
-    stdout/stderr are flushed; open files, the working directory and the arguments carry over."""
+def reexec_with_cpu_settings(*, differentiates: bool = False, verbose: bool = False) -> None:
+    """In a command-line tool, once its arguments are parsed and checked (so ``--help`` and a refused
+    command line answer at once) and before JAX starts its backend: apply the missing CPU settings.
+    ``XLA_FLAGS`` alone is set in this process, silently; the kept heap needs a re-run of this same
+    command line, which then gets both, announced in one short line (each setting under ``verbose``).
+    ``differentiates``: the process runs backward passes (training, Marigold-DC), which the YNNPACK
+    flags slow down (``xla_cpu_flags``), so it keeps XLA's. Before a re-run stdout/stderr are
+    flushed; open files, the working directory and the arguments carry over. Never in a library call."""
     env, added = cpu_environment(dict(os.environ), differentiates=differentiates)
     if not added:
         return
     if env.get("GLIBC_TUNABLES") == os.environ.get("GLIBC_TUNABLES") and not _jax_backend_started():
-        for line in added:
-            print(f"ssd-jax: using {line}", file=sys.stderr)
+        if verbose:
+            for line in added:
+                print(f"ssd-jax: using {line}", file=sys.stderr)
         os.environ.update(env)
         return
-    for line in added:
-        print(f"ssd-jax: re-running with {line}", file=sys.stderr)
+    if verbose:
+        for line in added:
+            print(f"ssd-jax: re-running with {line}", file=sys.stderr)
+    else:
+        print(f"ssd-jax: restarting once with faster CPU memory settings (--verbose: which; "
+              f"{host_malloc.OPT_OUT}=1: none)", file=sys.stderr)
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], env)

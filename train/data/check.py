@@ -22,6 +22,8 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from ssd_jax.runtime.cli_logging import setup_logging
+
 from .datasets import (
     HYPERSIM_RELEASE_SIZE,
     VKITTI_CAMERAS,
@@ -153,12 +155,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--vkitti-cameras", type=_names, default=VKITTI_CAMERAS,
                     help=f"comma-separated cameras (default: {','.join(VKITTI_CAMERAS)})")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
     return ap
 
 
 def main(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    setup_logging(args.verbose)
     if not args.hypersim and not args.vkitti:
         ap.error("give --hypersim DIR and/or --vkitti DIR")
     reports = []
