@@ -170,7 +170,8 @@ def test_resume_after_sigkill_and_sigterm_is_exact(tmp_path):
     assert resumed.returncode == 0, resumed.stdout + resumed.stderr
     assert f"resuming from step {stopped}" in resumed.stdout
     assert "differs" not in resumed.stdout + resumed.stderr
-    assert (run / "predictions.png").is_file()  # the initial examples were kept
+    assert (run / "predictions.png").is_file()  # drawn from the trained model alone, also after a resume
+    assert not (run / "init_examples.npz").exists()
     logged = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]  # every row whole
     assert logged == sorted(set(logged)) and logged[-1] == 36, logged  # no step logged twice
     again = _run(tmp_path / "full", *common)  # a finished run
@@ -555,3 +556,42 @@ def test_a_missing_data_folder_is_named_before_the_model_loads(tmp_path, capsys)
     (hs / "train" / "filename_meta_train.csv").write_text("rgb_path,depth_path\na.png,a.png\n")
     assert main(args) == 2
     assert f"error: Virtual KITTI 2: {tmp_path / 'nowhere'} does not exist" in capsys.readouterr().err
+
+
+def test_the_commands_train_run_prints_next_score_its_scenes_as_it_did(tmp_path):
+    """train.run's last lines give the commands to run next; run as printed, eval.run reports the
+    held-out MAE train.run printed (the same scenes, points and processing size), and infer the
+    sample's. The summary gives the held-out GT's depth range beside the errors."""
+    import csv
+    import re
+
+    workdir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "train.run", "--workdir", str(workdir), "synthetic_train_scenes=20",
+           "synthetic_eval_scenes=3", "synthetic_size=32x32", "micro_batch=2", "accumulation=1", "steps=3", "--no-progress"]
+    r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((workdir / "summary.json").read_text())
+    final = summary["final"]
+    assert summary["processing_resolution"] == 32 and len(final["maes"]) == 3
+    assert np.isclose(np.mean(final["maes"]), final["mae"])
+    assert f"held-out: 3 scenes, GT depth {final['gt_min']:.2f}..{final['gt_max']:.2f} m" in r.stdout
+    assert f"held-out, trained:              MAE {final['mae']:.3f} m" in r.stdout
+    assert "inference checkpoint: run/export (it processes at 32 px, as trained)" in r.stdout  # relative to the cwd
+    commands = [line.strip() for line in r.stdout.splitlines() if line.startswith("  python -m ")]
+    assert len(commands) == 2 and "--dataset synthetic --count 3 --size 32x32" in commands[1], r.stdout
+    for command in commands:
+        done = subprocess.run(command, shell=True, cwd=tmp_path, capture_output=True, text=True, timeout=900)
+        assert done.returncode == 0, (command, done.stderr[-3000:])
+    evaluated = json.loads((tmp_path / "results" / "demo_synthetic" / "summary.json").read_text())
+    assert evaluated["processing_resolution"] == 32  # the export's, not the protocol's native size
+    assert np.isclose(evaluated["settings"]["stored"]["mae"], final["mae"], rtol=1e-4, atol=1e-5)
+    with open(tmp_path / "results" / "demo_synthetic" / "results.csv", newline="") as f:
+        per_scene = [float(row["mae"]) for row in sorted(csv.DictReader(f), key=lambda row: row["name"])]
+    np.testing.assert_allclose(per_scene, final["maes"], rtol=1e-4, atol=1e-5)
+    one = subprocess.run([sys.executable, "-m", "ssd_jax.infer", "--checkpoint", str(workdir / "export"),
+                          "--image", "data/demo_synthetic/rgb/0000.png", "--sparse", "data/demo_synthetic/sparse/0000.npy",
+                          "--gt", "data/demo_synthetic/gt/0000.npy", "--out", "scene0.npy"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert one.returncode == 0, one.stderr[-3000:]
+    assert re.search(rf"MAE {final['maes'][0]:.3f} m", one.stdout), (one.stdout, final["maes"][0])
+    assert (tmp_path / "runs" / "room_depth.png").is_file()  # the sample's picture, as the printed command asked

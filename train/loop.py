@@ -40,7 +40,7 @@ from .build import build_datasets, build_model, param_shardings
 from .checkpointing import TrainCheckpointError, TrainCheckpoints
 from .config import TrainConfig, config_differences, to_dict
 from .data.loader import training_iterator
-from .evaluate import evaluate, save_predictions_png
+from .evaluate import SCORE_KEYS, evaluate, evaluate_modes, save_predictions_png
 from .metrics_log import MetricsLog
 
 log = logging.getLogger("train")
@@ -167,35 +167,24 @@ def _scores(ev: dict) -> dict:
     return {k: v for k, v in ev.items() if k != "examples"}
 
 
-def evaluate_initial(s: Session) -> tuple[dict, list]:
-    """Held-out scores of the initial model (with and without the condition), kept in
-    ``init_eval.json``; a resumed run reads them back. Returns (summary entries, examples)."""
-    cfg, path, examples_path = s.cfg, s.workdir / "init_eval.json", s.workdir / "init_examples.npz"
+def evaluate_initial(s: Session) -> dict:
+    """Held-out scores of the initial model (with and without the condition, one pass), kept in
+    ``init_eval.json``; a resumed run reads them back. Returns the summary's entries."""
+    cfg, path = s.cfg, s.workdir / "init_eval.json"
     if s.start_step > 0:
         prev = read_record(path, "the initial model's scores") or {}
-        return {k: v for k, v in prev.items() if k.startswith("init") and isinstance(v, dict)}, _read_examples(examples_path)
+        return {k: v for k, v in prev.items() if k.startswith("init") and isinstance(v, dict)}
     t0 = time.perf_counter()
-    init_eval = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes)
-    init_zero = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes, zero_condition=True)
-    entries = {"start_step": 0, "init": _scores(init_eval), "init_zero_condition": _scores(init_zero)}
+    ev = evaluate_modes(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes, examples=0)
+    entries = {"start_step": 0, "init": ev.get("condition", {}), "init_zero_condition": _zero_scores(ev)}
     _write_atomic(path, json.dumps(entries))
-    examples = init_eval.get("examples", [])
-    if examples:  # for predictions.png, also after a resume
-        np.savez(examples_path, **{f"{k}_{i}": a for i, ex in enumerate(examples) for k, a in zip(("rgb", "gt", "pred"), ex)})
     log.info("evaluated the initial model (%.0f s)", time.perf_counter() - t0)
-    return {k: v for k, v in entries.items() if k.startswith("init")}, examples
+    return {k: v for k, v in entries.items() if k.startswith("init")}
 
 
-def _read_examples(path: Path) -> list:
-    if not path.is_file():
-        return []
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            n = len([k for k in z.files if k.startswith("rgb_")])
-            return [(z[f"rgb_{i}"], z[f"gt_{i}"], z[f"pred_{i}"]) for i in range(n)]
-    except Exception as e:  # zipfile, numpy and OS errors for a damaged archive
-        log.warning("%s is unreadable (%s): predictions.png is left out", path, type(e).__name__)
-        return []
+def _zero_scores(ev: dict) -> dict:
+    """The zero-condition scores as the summary keeps them: MAE/RMSE and the interpolation's."""
+    return {k: v for k, v in ev.get("zero_condition", {}).items() if k in SCORE_KEYS}
 
 
 class Stopped(Exception):
@@ -292,22 +281,31 @@ def train_loop(s: Session) -> dict:
             "skipped_samples": skipped_total}
 
 
-def evaluate_final(s: Session, init_examples: list) -> dict:
-    """Held-out scores of the trained model; ``predictions.png`` when there are examples of both."""
+def evaluate_final(s: Session) -> dict:
+    """Held-out scores of the trained model with and without the condition (one pass), with the
+    conditioned model's MAE per scene (``maes``), and ``predictions.png`` of its first held-out scenes."""
     t0 = time.perf_counter()
-    final = evaluate(s.eval_model, s.full_params(), s.eval_set, s.cfg.synthetic_eval_scenes)
-    final_zero = evaluate(s.eval_model, s.full_params(), s.eval_set, s.cfg.synthetic_eval_scenes, zero_condition=True)
-    if final.get("examples") and init_examples:
-        save_predictions_png(s.workdir / "predictions.png", init_examples, final["examples"])
+    ev = evaluate_modes(s.eval_model, s.full_params(), s.eval_set, s.cfg.synthetic_eval_scenes)
+    if ev.get("examples") and hosts.is_primary():
+        save_predictions_png(s.workdir / "predictions.png", ev["examples"])
     log.info("evaluated the trained model (%.0f s)", time.perf_counter() - t0)
-    return {"final": _scores(final), "final_zero_condition": _scores(final_zero)}
+    final = {**ev["condition"], "maes": ev["maes"]["condition"]} if ev else {}
+    return {"final": final, "final_zero_condition": _zero_scores(ev)}
 
 
 def export(s: Session) -> Path:
-    """The trained model as an inference checkpoint, ``workdir/export``."""
+    """The trained model as an inference checkpoint, ``workdir/export``. A model trained on the
+    synthetic scenes records their longer side as its processing resolution (the tools' default for
+    it); one trained on Hypersim and Virtual KITTI records none, so the tools use Marigold's 768."""
     path = s.workdir / "export"
-    save_checkpoint(path, {**s.frozen, **jax.device_get(s.trainable)}, s.ssd_config, overwrite=True)
+    save_checkpoint(path, {**s.frozen, **jax.device_get(s.trainable)}, s.ssd_config, overwrite=True,
+                    processing_resolution=trained_resolution(s.cfg))
     return path
+
+
+def trained_resolution(cfg: TrainConfig) -> int | None:
+    """The processing resolution an export records: the synthetic scenes' longer side, or None."""
+    return max(cfg.synthetic_size) if cfg.data == "synthetic" else None
 
 
 # What a run writes in its workdir (and the hidden staging copy of ``export/``), and its mark.
@@ -401,10 +399,10 @@ def _run_phases(s: Session, start: int, redo_final: bool) -> dict:
         s.ckpts.close()
         return done
     summary: dict = {"start_step": start}
-    init_entries, init_examples = evaluate_initial(s)
-    summary.update(init_entries)
+    summary.update(evaluate_initial(s))
     summary.update(train_loop(s))
-    summary.update(evaluate_final(s, init_examples))
-    summary.update({"steps": s.cfg.steps, "export": str(export(s))})
+    summary.update(evaluate_final(s))
+    summary.update({"steps": s.cfg.steps, "export": str(export(s)), "processing_resolution": trained_resolution(s.cfg),
+                    "eval_scenes": min(s.cfg.synthetic_eval_scenes, len(s.eval_set)) if s.eval_set is not None else 0})
     _write_atomic(workdir / "summary.json", json.dumps(summary, indent=2))
     return summary
