@@ -325,7 +325,10 @@ def report(run: Run, summary: dict) -> None:
               f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), time per image: mean "
               f"{v['latency_mean_s'] * 1e3:.1f} ms, median {v['latency_median_s'] * 1e3:.1f} ms "
               f"(first call, with compilation: {v['latency_first_s'] * 1e3:.0f} ms){bad}")
-    print(f"protocol: {run.protocol.name} ({run.protocol.description})")
+    processing = (f"{run.processing_hw[1]}x{run.processing_hw[0]}" if run.processing_hw else
+                  f"longer side {run.resolution}" if run.resolution else "native size")
+    used = f"; processed at {processing}" if run.request.method != "interpolation" else ""
+    print(f"protocol: {run.protocol.name} ({run.protocol.description}){used}")
 
 
 def run(req: EvalRequest) -> dict:

@@ -11,7 +11,7 @@ metres, 0 = missing). A missing file or folder raises :class:`RawDataError` nami
 | void150/500/1500 | ``void_release/`` with ``void_N/test_*.txt`` lists | the release's sparse maps |
 | kitti | ``depth_selection/val_selection_cropped/`` | ``velodyne_raw``, outlier-filtered |
 | ddad | VPP4DC ``pregenerated/val/{rgb,gt,hints,intrinsics}`` | ``hints``, outlier-filtered |
-| synthetic | none (ray-cast rooms and streets) | 500 points of GT |
+| synthetic | none: the demo's held-out ray-cast rooms | 1% of the pixels of GT, as train.run draws them |
 """
 
 from __future__ import annotations

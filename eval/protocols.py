@@ -170,7 +170,7 @@ def _table() -> dict[str, dict[str, Protocol]]:
         "kitti": native("KITTI-DC val_selection_cropped (1000), 1216x352, velodyne_raw outlier-filtered"),
         "ddad": {"paper": Protocol("paper", 0, processing_size=(480, 768), description=ddad + "; processed at 768x480"),
                  "marigold-dc": Protocol("marigold-dc", 768, description=ddad + "; longer side to 768")},
-        "synthetic": native("the demo's held-out ray-cast rooms, 1% of the pixels of GT as points"),
+        "synthetic": native("ray-cast rooms (by default the demo's held-out scenes and points)"),
     }
 
 

@@ -296,8 +296,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("folders", nargs="+", type=Path, help="eval.run --out folders")
     ap.add_argument("--out", required=True, type=Path, help="folder for report.md and the sweep plots")
     ap.add_argument("--paper-row", action="append", default=[], metavar="NAME=KEY",
-                    help="compare the run named NAME with the paper's row KEY (keys: see eval/paper_results.json, "
-                         "e.g. ssd-low-density); repeatable")
+                    help="compare the run named NAME with the paper's row KEY (" + ", ".join(load_paper_results()["methods"])
+                         + "); repeatable")
     ap.add_argument("--force", action="store_true",
                     help="replace a report.md or sweep_*.png in --out that eval.report did not write")
     ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")

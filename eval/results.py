@@ -240,7 +240,11 @@ def table2(entries: list[dict], times: bool = False) -> str:
     (the column's sparsity note)."""
     columns = list(dict.fromkeys((e["dataset"], e["label"]) for e in entries))
     order = list(DATASET_TITLES)
-    columns.sort(key=lambda c: (order.index(c[0]) if c[0] in order else len(order), c[1]))
+    def points(label: str) -> tuple[int, str]:  # "(200 pts)" before "(1000 pts)"; the stored condition first
+        digits = "".join(ch for ch in label if ch.isascii() and ch.isdigit())
+        return (int(digits) if digits else -1), label
+
+    columns.sort(key=lambda c: (order.index(c[0]) if c[0] in order else len(order), points(c[1])))
     methods = list(dict.fromkeys(e["method"] for e in entries))
     cell = {(e["method"], e["dataset"], e["label"]): e["summary"] for e in entries}
     time_title = f" | {TIME_HEADER}" if times else ""

@@ -10,9 +10,10 @@ Methods: ``ssd`` (Marigold-SSD, the default with ``--checkpoint``), ``e2e-ls`` (
 least squares: the plain VAE decoder of a freshly converted Marigold-E2E checkpoint, no
 condition) and ``interpolation`` (barycentric, no checkpoint). Metrics are per-image MAE and RMSE
 in metres over ``gt > 0`` on the GT grid, averaged over images, plus the figures pooled over all
-pixels. The folder's protocol (``meta.json``, ``eval/protocols.py``) sets the processing size and
-where the prediction is scored (NYUv2, paper protocol: downscaled and cropped to 304x228);
-``--processing-resolution`` overrides the processing size. Time per image: the mean over the
+pixels. The folder's protocol (its ``meta.json``) sets where the prediction is scored (NYUv2, paper
+protocol: downscaled and cropped to 304x228) and the processing size, unless the checkpoint records
+the resolution it was trained at (``train.run``'s demo export: 64), which is then used;
+``--processing-resolution`` overrides both. Time per image: the mean over the
 images after the first call, which compiles and is reported apart.
 ``--num-points`` re-samples the condition from valid GT at each count (seed 2024) instead of using
 the prepared sparse maps. Writes into ``--out``: ``results.csv`` (one row per image and setting,
@@ -64,10 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--ensembling", choices=methods.ENSEMBLINGS,
                     help="marigold-ls/-optim: members aligned to each other, then one fit (marigold, the default) or "
                          "each fitted to the points, then their median (points, marigold-dc's own)")
-    ap.add_argument("--seed", type=int, default=2024, help="marigold-*: the seed of the members' x_T (default: %(default)s)")
+    ap.add_argument("--seed", type=int, default=2024,
+                    help="marigold-*: the seed of the members' initial noise (default: %(default)s)")
     ap.add_argument("--out", required=True, type=Path, help="results folder (rerun the same command to resume)")
     ap.add_argument("--processing-resolution", type=int,
-                    help="longer side in pixels, 0 = native (default: the protocol's, in the folder's meta.json)")
+                    help="longer side in pixels, 0 = native (default: the one the checkpoint was trained at when it "
+                         "records one, as train.run's demo export does, else the protocol's, in the folder's meta.json)")
     ap.add_argument("--num-points", help="sparsity sweep: comma-separated point counts, e.g. 100,500,5000")
     ap.add_argument("--limit", type=int, help="only the first M images (sorted by name)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
@@ -75,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--name", help="method name in the tables (default: what ran, e.g. 'Marigold-SSD (demo/export)' or "
                          "'barycentric interpolation')")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ap.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
+    ap.add_argument("--verbose", action="store_true",
+                    help="also name the CPU settings the tool restarts with, and third-party INFO logs (Orbax, JAX)")
     return ap
 
 

@@ -5,8 +5,9 @@ Layout (an Orbax composite checkpoint directory):
 - ``params``: the inference params tree (:mod:`ssd_jax.params`) of the config's variant
   (:mod:`ssd_jax.variants`; a config without one is late fusion), float32;
 - ``meta`` (JSON): ``{"format": "ssd-jax", "version": 2, "config": SSDConfig.to_dict(),
-  "decoder_is_vae": bool}``. ``decoder_is_vae``: D_C's decoder is the VAE's own (a fresh
-  conversion), so the plain VAE decoder can be run from it (the E2E + LS baseline).
+  "decoder_is_vae": bool}``, and ``"processing_resolution": int`` (1..8192) where the checkpoint
+  records the longer side it was trained at. ``decoder_is_vae``: D_C's decoder is the VAE's own (a
+  fresh conversion), so the plain VAE decoder can be run from it (the E2E + LS baseline).
 
 Version 1 checkpoints (written before the 3-channel condition) load as the mask variant.
 """

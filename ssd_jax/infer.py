@@ -132,6 +132,12 @@ def _metres_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _points(sparse: Path) -> np.ndarray:
+    """The sparse map's valid points for the --vis overlay (the file was read and checked already)."""
+    arr = np.asarray(np.load(sparse, allow_pickle=False), np.float64)
+    return np.where(np.isfinite(arr) & (arr > 0), arr, 0.0)
+
+
 def _gt_for(gt: Path | None, image: Path, folder_mode: bool) -> Path | None:
     return None if gt is None else (gt / f"{image.stem}.npy" if folder_mode else gt)
 
@@ -190,11 +196,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="marigold-ls/-optim: how members are combined: marigold (aligned to each other as Marigold "
                         "does, then one fit to the points; the default) or points (each fitted to the points, then "
                         "their median; marigold-dc's own)")
-    p.add_argument("--seed", type=int, default=2024, help="marigold-*: the seed of the members' x_T (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=2024,
+                   help="marigold-*: the seed of the members' initial noise (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace existing outputs (never an input)")
     p.add_argument("--skip-existing", action="store_true",
                    help="folder mode: leave out the samples whose outputs exist (to continue a run)")
-    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
+    p.add_argument("--verbose", action="store_true",
+                   help="also name the CPU settings the tool restarts with, and third-party INFO logs (Orbax, JAX)")
     return p
 
 
@@ -251,7 +259,7 @@ def _run(args, pairs, inputs, sampling) -> int:
     from .checkpoint import CheckpointError
     from .configs import ConfigError
     from .depth.visualize import save_depth_png
-    from .pipeline import InputError, Pipeline, prepare_sparse
+    from .pipeline import InputError, Pipeline
 
     try:
         todo = _check_outputs(pairs, inputs, args.force, args.skip_existing)  # again: the outputs as they are now
@@ -270,7 +278,7 @@ def _run(args, pairs, inputs, sampling) -> int:
             hw = prepare_image(image).shape[:2]
             prepare_sparse(sparse, hw)
             if args.gt is not None:
-                _check_gt(args.gt, hw)
+                _check_gt(_gt_for(args.gt, image, args.image.is_dir()), hw)
         except InputError as e:
             print(f"error: {image}: {e}", file=sys.stderr)
             return 2
@@ -282,6 +290,7 @@ def _run(args, pairs, inputs, sampling) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     failed: list[str] = []
+    written = 0
     scores: list[tuple[float, float]] = []
     folder_mode = args.image.is_dir()
     if folder_mode:
@@ -291,8 +300,6 @@ def _run(args, pairs, inputs, sampling) -> int:
         t0 = time.perf_counter()
         try:
             depth = pipe(image, sparse)
-            gt = _gt_for(args.gt, image, folder_mode)
-            score = _score(gt, depth) if gt is not None else None
         except InputError as e:
             print(f"error: {image}: {e}", file=sys.stderr)
             failed.append(image.name)
@@ -303,7 +310,7 @@ def _run(args, pairs, inputs, sampling) -> int:
                   "nothing written", file=sys.stderr)
             failed.append(image.name)
             continue
-        points = prepare_sparse(sparse, depth.shape)[0] if args.vis_points and vis is not None else None
+        points = _points(sparse) if args.vis_points and vis is not None else None
 
         def picture(path, depth, points=points):
             save_depth_png(path, depth, value_range=args.vis_range, points=points)
@@ -324,8 +331,16 @@ def _run(args, pairs, inputs, sampling) -> int:
             print(f"error: {image}: could not write {o} ({e.strerror or e})", file=sys.stderr)
             failed.append(image.name)
             continue
+        written += 1
         timing = f"{seconds:.2f} s, including compilation" if compiled else f"{seconds:.2f} s"
         against = ""
+        gt = _gt_for(args.gt, image, folder_mode)
+        try:  # after the writes: a bad GT file costs the score, not the depth
+            score = _score(gt, depth) if gt is not None else None
+        except InputError as e:
+            print(f"error: {image}: {e} (its depth was written, not scored)", file=sys.stderr)
+            failed.append(image.name)
+            score = None
         if score is not None:
             scores.append(score[:2])
             against = f"; against GT ({score[2]:.2f}..{score[3]:.2f} m): MAE {score[0]:.3f} m, RMSE {score[1]:.3f} m"
@@ -337,7 +352,7 @@ def _run(args, pairs, inputs, sampling) -> int:
     if folder_mode:
         mean = (f"; mean over them against GT: MAE {np.mean([m for m, _ in scores]):.3f} m, "
                 f"RMSE {np.mean([r for _, r in scores]):.3f} m" if scores else "")
-        print(f"{len(todo) - len(failed)} of {len(todo)} sample(s) written to {args.out}{mean}")
+        print(f"{written} of {len(todo)} sample(s) written to {args.out}{mean}")
     return 1 if failed else 0
 
 

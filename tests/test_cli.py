@@ -68,7 +68,7 @@ def test_help_answers_at_once_without_a_rerun_or_internal_names(name):
     t0 = time.perf_counter()
     r = subprocess.run([sys.executable, "-m", name.removesuffix(".__main__"), "--help"], capture_output=True, text=True,
                        env=_without_cpu_settings(), timeout=120)
-    assert r.returncode == 0 and r.stderr == "", r.stderr  # no "restarting" line: --help re-runs nothing
+    assert r.returncode == 0 and "ssd-jax:" not in r.stderr, r.stderr  # no "restarting" line: --help re-runs nothing
     assert "--verbose" in r.stdout  # every tool has it
     assert "``" not in r.stdout and ".py" not in r.stdout.replace("python -m", ""), r.stdout  # no internal references
     assert time.perf_counter() - t0 < 90  # imports only (torch for convert.*), on a busy 2-core machine

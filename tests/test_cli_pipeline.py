@@ -599,3 +599,26 @@ def test_infer_scores_against_gt_says_what_its_time_includes_and_counts_what_it_
     assert "must be a file, as --image is" in capsys.readouterr().err
     assert infer_main([*one, "--vis-points", "--out", str(tmp_path / "x.npy")]) == 2
     assert "give --vis too" in capsys.readouterr().err
+
+
+def test_a_bad_gt_file_costs_its_score_not_its_depth(setup, tmp_path, capsys):
+    import shutil
+
+    d = setup
+    (tmp_path / "imgs").mkdir()
+    (tmp_path / "gt").mkdir()
+    shutil.copy(d / "imgs" / "a.png", tmp_path / "imgs" / "a.png")  # a folder of one image
+    np.save(tmp_path / "gt" / "a.npy", np.full((30, 45), 3.0, np.float32))
+    args = ["--checkpoint", str(d / "ckpt"), "--processing-resolution", "32", "--image", str(tmp_path / "imgs"),
+            "--sparse", str(d / "sparse"), "--gt", str(tmp_path / "gt")]
+    assert infer_main([*args, "--out", str(tmp_path / "one")]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].startswith(f"1 of 1 sample(s) written to {tmp_path / 'one'}; mean")
+    np.save(tmp_path / "gt" / "a.npy", np.ones((3, 3), np.float32))  # now on another grid
+    assert infer_main([*args, "--out", str(tmp_path / "two")]) == 2  # one sample: refused before the model loads
+    assert "is float32 [3, 3], not numbers [H, W] on the image's grid [30, 45]" in capsys.readouterr().err
+    shutil.copy(d / "imgs" / "b.png", tmp_path / "imgs" / "b.png")
+    np.save(tmp_path / "gt" / "b.npy", np.full((37, 29), 3.0, np.float32))
+    assert infer_main([*args, "--out", str(tmp_path / "three")]) == 1
+    out, err = capsys.readouterr()
+    assert "(its depth was written, not scored)" in err and out.splitlines()[-1].startswith("2 of 2 sample(s) written")
+    assert np.load(tmp_path / "three" / "a.npy").shape == (30, 45)

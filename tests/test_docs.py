@@ -67,3 +67,20 @@ def test_the_checker_finds_each_kind_of_diary_phrase():
     assert {"doc.md:3: quieter hour", "doc.md:3: this session", "doc.md:3: the build before",
             "doc.md:3: 2f9c067"} <= set(hits)
     assert not [h for h in hits if h.startswith("doc.md:4:")], hits
+
+
+_LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def broken_links(text: str, base: Path) -> list[str]:
+    """The relative link and image targets in markdown ``text`` that do not exist below ``base``
+    (web addresses and in-page anchors are not checked)."""
+    targets = (m.group(1).split("#")[0] for m in _LINK.finditer(text))
+    return [t for t in targets if t and "://" not in t and not t.startswith("mailto:") and not (base / t).exists()]
+
+
+def test_every_relative_link_and_picture_in_the_docs_exists():
+    missing = [f"{path.relative_to(ROOT)}: {t}" for path in _docs()
+               for t in broken_links(path.read_text(encoding="utf-8"), path.parent)]
+    assert not missing, missing
+    assert broken_links("![a](docs/none.png) [b](README.md) [c](https://x.org/y.png) [d](#top)", ROOT) == ["docs/none.png"]

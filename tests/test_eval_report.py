@@ -2,7 +2,6 @@
 time column, the reproduction table, the sweep plots and what it prints."""
 
 import json
-import math
 
 import numpy as np
 import pytest
@@ -161,4 +160,13 @@ def test_time_cell_formats():
     for latency, cell in ((0.000432, "0.000432"), (2.5, "2.5"), (1234.5, "1234")):
         e = [{"method": "m", "dataset": "nyu", "label": "", "summary": _setting(0.1, 0.2, latency=latency)}]
         assert table2(e, times=True).splitlines()[2].endswith(f" | {cell} |"), latency
-    assert math.isclose(_setting(0.1, 0.2)["latency_mean_s"], 0.25)
+
+
+def test_a_sweeps_columns_go_by_the_number_of_points():
+    from eval.results import table2
+
+    entries = [{"method": "m", "dataset": "synthetic", "label": f"({k} pts)", "summary": {"mae": k, "rmse": k}}
+               for k in (10, 1000, 200, 41)]
+    head = table2(entries).splitlines()[0]
+    where = [head.index(f"({k} pts)") for k in (10, 41, 200, 1000)]
+    assert where == sorted(where)

@@ -582,16 +582,16 @@ def test_the_commands_train_run_prints_next_score_its_scenes_as_it_did(tmp_path)
     for command in commands:
         done = subprocess.run(command, shell=True, cwd=tmp_path, capture_output=True, text=True, timeout=900)
         assert done.returncode == 0, (command, done.stderr[-3000:])
-    evaluated = json.loads((tmp_path / "results" / "demo_synthetic" / "summary.json").read_text())
+    evaluated = json.loads((tmp_path / "results" / "run_synthetic" / "summary.json").read_text())
     assert evaluated["processing_resolution"] == 32  # the export's, not the protocol's native size
     assert np.isclose(evaluated["settings"]["stored"]["mae"], final["mae"], rtol=1e-4, atol=1e-5)
-    with open(tmp_path / "results" / "demo_synthetic" / "results.csv", newline="") as f:
+    with open(tmp_path / "results" / "run_synthetic" / "results.csv", newline="") as f:
         per_scene = [float(row["mae"]) for row in sorted(csv.DictReader(f), key=lambda row: row["name"])]
     np.testing.assert_allclose(per_scene, final["maes"], rtol=1e-4, atol=1e-5)
     one = subprocess.run([sys.executable, "-m", "ssd_jax.infer", "--checkpoint", str(workdir / "export"),
-                          "--image", "data/demo_synthetic/rgb/0000.png", "--sparse", "data/demo_synthetic/sparse/0000.npy",
-                          "--gt", "data/demo_synthetic/gt/0000.npy", "--out", "scene0.npy"],
+                          "--image", "data/run_synthetic/rgb/0000.png", "--sparse", "data/run_synthetic/sparse/0000.npy",
+                          "--gt", "data/run_synthetic/gt/0000.npy", "--out", "scene0.npy"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert one.returncode == 0, one.stderr[-3000:]
     assert re.search(rf"MAE {final['maes'][0]:.3f} m", one.stdout), (one.stdout, final["maes"][0])
-    assert (tmp_path / "runs" / "room_depth.png").is_file()  # the sample's picture, as the printed command asked
+    assert (tmp_path / "run_room_depth.png").is_file()  # the sample's picture, as the printed command asked

@@ -106,6 +106,7 @@ def test_widened_unet_starts_as_marigold_widens_it():
                                   params["conditional_decoder"]["decoder"]["conv_out"]["kernel"])
 
 
+@pytest.mark.training
 @pytest.mark.parametrize("variant,trained,lrs", [
     ("late_fusion", {"unet", "conditional_decoder"}, {"unet": 3e-6, "conditional_decoder": 3e-5}),
     ("frozen_vae_sparse", {"unet"}, {"unet": 3e-5}),
@@ -177,6 +178,7 @@ def test_density_presets_are_the_papers():
         TrainConfig(variant="frozen_vae_sparse", condition_mask=True)
 
 
+@pytest.mark.training
 def test_an_early_variant_starts_from_a_converted_checkpoint_only(tmp_path):
     make_random_pipeline(tmp_path / "e2e", tiny=True, text_encoder=False)
     # D_C's decoder is still the VAE's D

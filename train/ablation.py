@@ -130,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--densities", default=",".join(f"{d:g}" for d in DENSITIES),
                    help="held-out condition densities, fractions of the pixels (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="write into an --out that holds other files")
-    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
+    p.add_argument("--verbose", action="store_true",
+                   help="also name the CPU settings the tool restarts with, and third-party INFO logs (Orbax, JAX)")
     p.add_argument("overrides", nargs="*", help="key=value overrides of the demo preset, for every variant")
     return p
 

@@ -12,6 +12,7 @@ import numpy as np
 from ssd_jax.depth.interpolation import barycentric_interpolate, interpolate_batch
 from ssd_jax.depth.metrics import mae_rmse
 from ssd_jax.model import SSDModel
+from ssd_jax.synthetic import HELD_OUT_DENSITY, HELD_OUT_POINTS_SEED
 
 from .data.loader import sample_sparse
 
@@ -40,7 +41,8 @@ def _predict(model: SSDModel, fwd, params, rgb: np.ndarray, sparse: np.ndarray, 
     return np.asarray(depth[0])
 
 
-def evaluate_modes(model: SSDModel, params, dataset, n: int, density: float = 0.01, seed: int = 1234,
+def evaluate_modes(model: SSDModel, params, dataset, n: int, density: float = HELD_OUT_DENSITY,
+                   seed: int = HELD_OUT_POINTS_SEED,
                    modes: tuple[str, ...] = ("condition", "zero_condition"), examples: int = EXAMPLE_ROWS) -> dict:
     """One pass over the first ``n`` held-out scenes (points drawn once per scene at ``density``),
     the model run in each of ``modes`` ("condition": with the sparse points; "zero_condition": the
@@ -91,7 +93,7 @@ def evaluate_modes(model: SSDModel, params, dataset, n: int, density: float = 0.
     return out
 
 
-def evaluate(model: SSDModel, params, dataset, n: int, density: float = 0.01, seed: int = 1234,
+def evaluate(model: SSDModel, params, dataset, n: int, density: float = HELD_OUT_DENSITY, seed: int = HELD_OUT_POINTS_SEED,
              zero_condition: bool = False, examples: int = EXAMPLE_ROWS) -> dict:
     """Held-out scores of one mode (:func:`evaluate_modes`): :data:`SCORE_KEYS` and
     :data:`GT_KEYS`, metres, and ``"examples"``."""

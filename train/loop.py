@@ -309,8 +309,9 @@ def trained_resolution(cfg: TrainConfig) -> int | None:
 
 
 # What a run writes in its workdir (and the hidden staging copy of ``export/``), and its mark.
-OUTPUTS = ("config.json", "checkpoints", "synthetic", "metrics.jsonl", "tb", "init_eval.json", "init_examples.npz",
-           "predictions.png", "export", "summary.json")
+OUTPUTS = ("config.json", "checkpoints", "synthetic", "metrics.jsonl", "tb", "init_eval.json", "predictions.png",
+           "export", "summary.json")
+LEGACY_OUTPUTS = ("init_examples.npz",)  # what earlier versions wrote there too
 MARK = ".ssd-jax-train-run"
 MARK_TEXT = "a train.run workdir: rerun the same command to resume\n"
 
@@ -322,7 +323,8 @@ class WorkdirError(ValueError):
 def _legacy_run(workdir: Path, entries: list[str]) -> bool:
     """A train.run workdir from before the mark: nothing but train.run's outputs, and a
     ``config.json`` that is a train.run config (its keys are TrainConfig's fields)."""
-    if not {"config.json", "checkpoints"} <= set(entries) or not set(entries) <= {*OUTPUTS, ".export.ssd-jax-partial"}:
+    known = {*OUTPUTS, *LEGACY_OUTPUTS, ".export.ssd-jax-partial"}
+    if not {"config.json", "checkpoints"} <= set(entries) or not set(entries) <= known:
         return False
     try:
         raw = json.loads((workdir / "config.json").read_text())
@@ -345,7 +347,7 @@ def claim_workdir(workdir: Path, force: bool = False) -> bool:
         raise WorkdirError(f"--workdir {workdir} cannot be read ({e.strerror or e})") from None
     ours = MARK in entries or _legacy_run(workdir, entries)
     if entries and not ours and not force:
-        foreign = [e for e in entries if e not in OUTPUTS] or entries
+        foreign = [e for e in entries if e not in (*OUTPUTS, *LEGACY_OUTPUTS)] or entries
         raise WorkdirError(
             f"--workdir {workdir} holds files train.run did not write ({', '.join(foreign[:3])}"
             f"{', ...' if len(foreign) > 3 else ''}); use another folder, or pass --force to write there "

@@ -13,6 +13,7 @@ command again), ``metrics.jsonl``, ``tb/`` (TensorBoard), ``predictions.png``, `
 from __future__ import annotations
 
 import argparse
+import shlex
 import signal
 import sys
 from pathlib import Path
@@ -35,11 +36,12 @@ SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "room"  # held-out sc
 
 
 def _shown(path: Path) -> str:
-    """``path`` relative to the working directory when it lies below it, for a command to copy."""
+    """``path`` for a command to copy: relative to the working directory when it lies below it, quoted."""
     try:
-        return str(Path(path).resolve().relative_to(Path.cwd()))
+        text = str(Path(path).resolve().relative_to(Path.cwd()))
     except ValueError:
-        return str(path)
+        text = str(path)
+    return shlex.quote(text)
 
 
 def print_summary(s: dict, cfg=None) -> None:
@@ -67,21 +69,25 @@ def print_summary(s: dict, cfg=None) -> None:
 
 
 def _print_next_steps(s: dict, cfg) -> None:
-    export = _shown(Path(s["export"]))
+    """The commands to run the export next, writing beside the workdir (never inside it: a resume
+    refuses a workdir holding files train.run did not write), named after it."""
+    workdir = Path(s["export"]).parent
+    export, name = _shown(Path(s["export"])), workdir.name or "demo"
     ours = cfg.seed == 0 and tuple(cfg.synthetic_size) == (64, 64)  # the sample is scene 0 of these held-out scenes
     if SAMPLE.is_dir():
-        sample = _shown(SAMPLE)
+        sample, out = _shown(SAMPLE), _shown(workdir.parent / f"{name}_room_depth")
         scene0 = (s.get("final") or {}).get("maes", [None])[0] if ours else None
-        said = f" (its MAE in the summary above: {scene0:.3f} m)" if scene0 is not None else ""
-        print(f"next: the export on the sample {sample}, held-out scene 0{said}:")
+        said = (f"held-out scene 0 (its MAE above: {scene0:.3f} m)" if scene0 is not None else
+                "held-out scene 0 of the demo's scenes" + ("" if ours else ", not of this run's"))
+        print(f"next: the export on the sample {sample}, {said}:")
         print(f"  python -m ssd_jax.infer --checkpoint {export} --image {sample}/image.png --sparse {sample}/sparse.npy "
-              f"--gt {sample}/gt.npy --out runs/room_depth.npy --vis runs/room_depth.png --vis-points")
+              f"--gt {sample}/gt.npy --out {out}.npy --vis {out}.png --vis-points")
     size = f" --size {cfg.synthetic_size[1]}x{cfg.synthetic_size[0]}" if tuple(cfg.synthetic_size) != (64, 64) else ""
     seed = f" --seed {cfg.seed}" if cfg.seed else ""
+    data, results = shlex.quote(f"data/{name}_synthetic"), shlex.quote(f"results/{name}_synthetic")
     print(f"and on all {cfg.synthetic_eval_scenes} held-out scenes with the evaluation tools (pip install -e \".[eval]\"):")
     print(f"  python -m eval.prepare --dataset synthetic --count {cfg.synthetic_eval_scenes}{size}{seed} "
-          f"--out data/demo_synthetic && python -m eval.run --data data/demo_synthetic --checkpoint {export} "
-          f"--out results/demo_synthetic")
+          f"--out {data} && python -m eval.run --data {data} --checkpoint {export} --out {results}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,7 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write into a --workdir that holds files train.run did not write (its outputs there are "
                         "replaced; other files stay)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (the same as progress=false)")
-    p.add_argument("--verbose", action="store_true", help="also third-party INFO logs (Orbax, JAX)")
+    p.add_argument("--verbose", action="store_true",
+                   help="also name the CPU settings the tool restarts with, and third-party INFO logs (Orbax, JAX)")
     return p
 
 

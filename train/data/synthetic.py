@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from ssd_jax.synthetic import render_scene
+from ssd_jax.synthetic import HELD_OUT_SEED, render_scene
 
 __all__ = ["render_scene", "write_hypersim_layout", "write_vkitti_layout"]
 
@@ -24,7 +24,7 @@ def write_hypersim_layout(root: str | Path, split: str, n: int, h: int, w: int, 
     rows = []
     for i in range(n):
         scene = f"ai_{900 + i // 10:03d}_{(i % 10) + 1:03d}" if split == "train" else f"ai_{800 + i // 10:03d}_{(i % 10) + 1:03d}"
-        rgb, depth = render_scene(i, "room", h, w, seed + (0 if split == "train" else 10_000))
+        rgb, depth = render_scene(i, "room", h, w, seed + (0 if split == "train" else HELD_OUT_SEED))
         (out / scene).mkdir(parents=True, exist_ok=True)
         rgb_rel, depth_rel = f"{scene}/rgb_cam_00_fr{i:04d}.png", f"{scene}/depth_plane_cam_00_fr{i:04d}.png"
         Image.fromarray(rgb).save(out / rgb_rel)
