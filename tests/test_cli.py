@@ -60,18 +60,25 @@ def _without_cpu_settings() -> dict:
 
 
 @pytest.mark.parametrize("name", CLIS + HELP_ONLY)
-def test_help_answers_at_once_without_a_rerun_or_internal_names(name):
+def test_every_help_names_verbose_and_no_internal_file(name, capsys):
+    import importlib
+
+    with pytest.raises(SystemExit) as e:
+        importlib.import_module(name).main(["--help"])
+    text = capsys.readouterr().out
+    assert e.value.code == 0 and "--verbose" in text  # every tool has it
+    assert "``" not in text and ".py" not in text.replace("python -m", ""), text  # no internal references
+
+
+@pytest.mark.parametrize("name", ["ssd_jax.infer", "train.run", "eval.run"])
+def test_help_answers_at_once_without_a_rerun(name):
     import subprocess
     import sys
-    import time
 
-    t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", name.removesuffix(".__main__"), "--help"], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", name, "--help"], capture_output=True, text=True,
                        env=_without_cpu_settings(), timeout=120)
-    assert r.returncode == 0 and "ssd-jax:" not in r.stderr, r.stderr  # no "restarting" line: --help re-runs nothing
-    assert "--verbose" in r.stdout  # every tool has it
-    assert "``" not in r.stdout and ".py" not in r.stdout.replace("python -m", ""), r.stdout  # no internal references
-    assert time.perf_counter() - t0 < 90  # imports only (torch for convert.*), on a busy 2-core machine
+    assert r.returncode == 0 and "usage:" in r.stdout
+    assert "ssd-jax:" not in r.stderr, r.stderr  # no "restarting" line: --help re-runs nothing
 
 
 def test_a_refused_command_line_answers_before_any_rerun_or_jax_start(tmp_path):

@@ -559,39 +559,37 @@ def test_a_missing_data_folder_is_named_before_the_model_loads(tmp_path, capsys)
 
 
 def test_the_commands_train_run_prints_next_score_its_scenes_as_it_did(tmp_path):
-    """train.run's last lines give the commands to run next; run as printed, eval.run reports the
-    held-out MAE train.run printed (the same scenes, points and processing size), and infer the
-    sample's. The summary gives the held-out GT's depth range beside the errors."""
+    """train.run's last lines give the commands to run next; run as printed, infer reports on the
+    shipped sample (held-out scene 0 of a demo-sized run) the MAE train.run gave that scene, and
+    eval.run the held-out MAE train.run printed (the same scenes, points and processing size). The
+    summary gives the held-out GT's depth range beside the errors."""
     import csv
-    import re
 
     workdir = tmp_path / "run"
     cmd = [sys.executable, "-m", "train.run", "--workdir", str(workdir), "synthetic_train_scenes=20",
-           "synthetic_eval_scenes=3", "synthetic_size=32x32", "micro_batch=2", "accumulation=1", "steps=3", "--no-progress"]
+           "synthetic_eval_scenes=3", "micro_batch=2", "accumulation=1", "steps=3", "--no-progress"]
     r = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads((workdir / "summary.json").read_text())
     final = summary["final"]
-    assert summary["processing_resolution"] == 32 and len(final["maes"]) == 3
+    assert summary["processing_resolution"] == 64 and len(final["maes"]) == 3
     assert np.isclose(np.mean(final["maes"]), final["mae"])
     assert f"held-out: 3 scenes, GT depth {final['gt_min']:.2f}..{final['gt_max']:.2f} m" in r.stdout
     assert f"held-out, trained:              MAE {final['mae']:.3f} m" in r.stdout
-    assert "inference checkpoint: run/export (it processes at 32 px, as trained)" in r.stdout  # relative to the cwd
+    assert "inference checkpoint: run/export (it processes at 64 px, as trained)" in r.stdout  # relative to the cwd
+    assert f"held-out scene 0 (its MAE above: {final['maes'][0]:.3f} m)" in r.stdout
     commands = [line.strip() for line in r.stdout.splitlines() if line.startswith("  python -m ")]
-    assert len(commands) == 2 and "--dataset synthetic --count 3 --size 32x32" in commands[1], r.stdout
+    assert len(commands) == 2 and "--dataset synthetic --count 3 --out data/run_synthetic" in commands[1], r.stdout
+    outputs = []
     for command in commands:
         done = subprocess.run(command, shell=True, cwd=tmp_path, capture_output=True, text=True, timeout=900)
         assert done.returncode == 0, (command, done.stderr[-3000:])
+        outputs.append(done.stdout)
+    assert f"MAE {final['maes'][0]:.3f} m" in outputs[0], (outputs[0], final["maes"][0])  # infer on samples/room
+    assert (tmp_path / "run_room_depth.png").is_file() and not (workdir / "run_room_depth.npy").exists()
     evaluated = json.loads((tmp_path / "results" / "run_synthetic" / "summary.json").read_text())
-    assert evaluated["processing_resolution"] == 32  # the export's, not the protocol's native size
+    assert evaluated["processing_resolution"] == 64  # the export's
     assert np.isclose(evaluated["settings"]["stored"]["mae"], final["mae"], rtol=1e-4, atol=1e-5)
     with open(tmp_path / "results" / "run_synthetic" / "results.csv", newline="") as f:
         per_scene = [float(row["mae"]) for row in sorted(csv.DictReader(f), key=lambda row: row["name"])]
     np.testing.assert_allclose(per_scene, final["maes"], rtol=1e-4, atol=1e-5)
-    one = subprocess.run([sys.executable, "-m", "ssd_jax.infer", "--checkpoint", str(workdir / "export"),
-                          "--image", "data/run_synthetic/rgb/0000.png", "--sparse", "data/run_synthetic/sparse/0000.npy",
-                          "--gt", "data/run_synthetic/gt/0000.npy", "--out", "scene0.npy"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=900)
-    assert one.returncode == 0, one.stderr[-3000:]
-    assert re.search(rf"MAE {final['maes'][0]:.3f} m", one.stdout), (one.stdout, final["maes"][0])
-    assert (tmp_path / "run_room_depth.png").is_file()  # the sample's picture, as the printed command asked
