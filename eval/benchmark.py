@@ -26,6 +26,7 @@ from .results import (
     STORED,
     RowWriter,
     legacy_run_names,
+    processing_label,
     read_rows,
     run_name,
     setting_order,
@@ -92,7 +93,8 @@ def open_run(req: EvalRequest) -> Run:
     if req.method != "interpolation" and not req.checkpoint.exists():
         raise EvalError(f"checkpoint {req.checkpoint} does not exist")
     protocol = evalset.protocol
-    trained = trained_resolution(req.checkpoint) if req.checkpoint and req.method != "interpolation" else None
+    meta = checkpoint_meta(req.checkpoint) if req.checkpoint and req.method != "interpolation" else None
+    trained = meta["processing_resolution"] if meta is not None else None
     if req.processing_resolution is None and trained is not None:  # a model trained at its own size (the demo's)
         resolution, processing_hw = trained, None
         log.info("processing at longer side %d, the resolution %s was trained at (--processing-resolution "
@@ -108,7 +110,7 @@ def open_run(req: EvalRequest) -> Run:
             sampling = Sampling(*req.sampling).for_method(req.method)
         except InputError as e:
             raise EvalError(f"--{e}") from None
-    model = checkpoint_config(req.checkpoint) if req.checkpoint and req.method != "interpolation" else None
+    model = meta["config"] if meta is not None else None
     variant = model.get("variant", "late_fusion") if model is not None else None
     config = {"data": str(Path(req.data).resolve()), "dataset": evalset.dataset, "method": req.name,
               "algorithm": req.method, "checkpoint": str(Path(req.checkpoint).resolve()) if req.checkpoint else None,
@@ -128,22 +130,14 @@ def open_run(req: EvalRequest) -> Run:
     return Run(req, evalset, config, names, resolution, processing_hw)
 
 
-def checkpoint_config(checkpoint: Path) -> dict:
-    """The model config a checkpoint's meta records (its fusion variant, its empty prompt), as JSON."""
-    from ssd_jax.checkpoint import CheckpointError, read_meta
-
-    try:
-        return read_meta(checkpoint)["config"]
-    except CheckpointError as e:
-        raise EvalError(str(e)) from None
-
-
-def trained_resolution(checkpoint: Path) -> int | None:
-    """The processing resolution a checkpoint records it was trained at (None: a converted one)."""
+def checkpoint_meta(checkpoint: Path) -> dict:
+    """What a checkpoint's meta records, read once: ``config`` (the model config as JSON: its fusion
+    variant, its empty prompt) and ``processing_resolution`` (the one it was trained at, or None)."""
     from ssd_jax.checkpoint import CheckpointError, read_meta, recorded_resolution
 
     try:
-        return recorded_resolution(read_meta(checkpoint), checkpoint)
+        meta = read_meta(checkpoint)
+        return {"config": meta["config"], "processing_resolution": recorded_resolution(meta, checkpoint)}
     except CheckpointError as e:
         raise EvalError(str(e)) from None
 
@@ -325,9 +319,8 @@ def report(run: Run, summary: dict) -> None:
               f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), time per image: mean "
               f"{v['latency_mean_s'] * 1e3:.1f} ms, median {v['latency_median_s'] * 1e3:.1f} ms "
               f"(first call, with compilation: {v['latency_first_s'] * 1e3:.0f} ms){bad}")
-    processing = (f"{run.processing_hw[1]}x{run.processing_hw[0]}" if run.processing_hw else
-                  f"longer side {run.resolution}" if run.resolution else "native size")
-    used = f"; processed at {processing}" if run.request.method != "interpolation" else ""
+    used = f"; processed at {processing_label(run.resolution, run.processing_hw)}" \
+        if run.request.method != "interpolation" else ""
     print(f"protocol: {run.protocol.name} ({run.protocol.description}){used}")
 
 

@@ -35,7 +35,17 @@ from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.paths import check_apart
 from ssd_jax.runtime.reading import read_json_object
 
-from .results import DATASET_TITLES, STORED, TIME_HEADER, display_name, is_count, sweep_curve, sweep_plot, table2
+from .results import (
+    DATASET_TITLES,
+    STORED,
+    TIME_HEADER,
+    display_name,
+    is_count,
+    processing_label,
+    sweep_curve,
+    sweep_plot,
+    table2,
+)
 
 PAPER_RESULTS = Path(__file__).with_name("paper_results.json")
 
@@ -59,10 +69,6 @@ def _protocol_settings(protocol: dict) -> dict:
     return {k: (tuple(v) if isinstance(v, list) else v) for k, v in protocol.items() if k not in ("name", "description")}
 
 
-def _processing(resolution: int, size: tuple | None) -> str:
-    if size:
-        return f"{size[1]}x{size[0]}"
-    return f"longer side {resolution}" if resolution else "native size"
 
 
 def setup_differences(summary: dict, dataset: str, produced_under: dict) -> list[str]:
@@ -92,7 +98,7 @@ def setup_differences(summary: dict, dataset: str, produced_under: dict) -> list
         ran = (summary["processing_resolution"], tuple(size) if size else None)
         row = (row_protocol["processing_resolution"], tuple(row_protocol["processing_size"] or ()) or None)
         if ran != row:
-            out.append(f"processed at {_processing(*ran)} (the row's: {_processing(*row)})")
+            out.append(f"processed at {processing_label(*ran)} (the row's: {processing_label(*row)})")
     if produced_under.get("dtype") and summary.get("dtype") and summary["dtype"] != produced_under["dtype"]:
         out.append(f"{summary['dtype']} (the row's: {produced_under['dtype']})")
     if produced_under.get("prompt_padding") and summary.get("checkpoint"):  # a checkpoint's run

@@ -108,6 +108,14 @@ def display_name(summary: dict) -> str:
     return name
 
 
+def processing_label(resolution: int, size: tuple | None) -> str:
+    """How a run was processed, for its tables and lines: ``size`` (H, W) as WxH, else the longer side
+    ``resolution``, 0 = the image's own size."""
+    if size:
+        return f"{size[1]}x{size[0]}"
+    return f"longer side {resolution}" if resolution else "native size"
+
+
 def is_count(text: str) -> bool:
     """Whether a setting names a point count (ASCII digits: ``"²".isdigit()`` is true too)."""
     return text.isascii() and text.isdigit()
