@@ -62,6 +62,7 @@ class EvalRequest:
     name: str | None = None
     progress: bool = True
     sampling: tuple | None = None  # marigold-*: (steps, ensemble, seed[, ensembling])
+    shard: tuple[int, int] | None = None  # (I, N): every N-th image from I, of those --limit leaves; None: all
 
 
 @dataclasses.dataclass
@@ -69,9 +70,10 @@ class Run:
     request: EvalRequest
     evalset: EvalSet
     config: dict  # what identifies the run (run.json)
-    names: list[str]  # the images, sorted
+    names: list[str]  # the images, sorted (this shard's: every N-th)
     resolution: int
     processing_hw: tuple[int, int] | None
+    total: int  # the images of the benchmark, of all shards (after --limit)
 
     @property
     def protocol(self) -> Protocol:
@@ -126,8 +128,15 @@ def open_run(req: EvalRequest) -> Run:
         config["prompt"] = {"tokens": model.get("prompt_tokens", 77), "padding": model.get("prompt_padding")}
     if not req.name:  # what ran, readably: "Marigold-SSD (demo/export)", "Marigold-DC, 50 steps (marigold)"
         config["method"] = run_name(config)
+    config["shard"] = {"index": req.shard[0], "count": req.shard[1]} if req.shard else None
     names = evalset.names[: req.limit] if req.limit else evalset.names
-    return Run(req, evalset, config, names, resolution, processing_hw)
+    total = len(names)
+    if req.shard:
+        names = names[req.shard[0]::req.shard[1]]
+        if not names:
+            raise EvalError(f"--shard {req.shard[0]}/{req.shard[1]}: the benchmark's {total} image(s) leave this shard "
+                            f"none; use at most {total} shards")
+    return Run(req, evalset, config, names, resolution, processing_hw, total)
 
 
 def checkpoint_meta(checkpoint: Path) -> dict:
@@ -172,7 +181,7 @@ def check_resumable(run: Run) -> None:
         before = as_recorded_now(before, run.config)
         diff = {k: (before.get(k), v) for k, v in run.config.items() if before.get(k) != v}
         if diff:
-            changes = ", ".join(f"{k}: {a!r} -> {b!r}" for k, (a, b) in diff.items())
+            changes = ", ".join(f"{k}: {shown(k, a)} -> {shown(k, b)}" for k, (a, b) in diff.items())
             raise EvalError(f"{run.request.out} holds results of a different run ({changes}); use another --out")
     elif run.request.out.exists() and not run.request.out.is_dir():
         raise EvalError(f"--out {run.request.out} is a file, not a folder")
@@ -180,6 +189,13 @@ def check_resumable(run: Run) -> None:
         entries = sorted(p.name for p in run.request.out.iterdir())
         raise EvalError(f"--out {run.request.out} holds files eval.run did not write ({', '.join(entries[:3])}"
                         f"{', ...' if len(entries) > 3 else ''}; no run.json): give a new or empty folder")
+
+
+def shown(key: str, value) -> str:
+    """A recorded setting as a message shows it: a shard as ``I/N`` (``none``: all images), the rest as repr."""
+    if key == "shard" and (value is None or isinstance(value, dict)):
+        return f"{value.get('index')}/{value.get('count')}" if value else "none"
+    return repr(value)
 
 
 def record_run(run: Run) -> None:
@@ -258,18 +274,39 @@ def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, pr
 
 
 
-def write_outputs(out: Path, config: dict, rows: list[dict], total: int) -> dict:
-    settings = summarize(rows)
+def write_outputs(out: Path, config: dict, rows: list[dict], total: int, shard: dict | None = None,
+                  compiled: int = 1) -> dict:
+    """``summary.json``, ``table.md`` and, for a sweep, ``sweep.png`` from the rows of the run's
+    images (``total``: how many rows a complete run has). ``shard``: a shard's record (its
+    summary's ``shard``; its tables say which shard). ``compiled``: the rows per setting whose
+    call compiled (a merge's: one per shard), left out of the mean time."""
+    settings = summarize(rows, compiled)
     summary = {**config, "complete": len(rows) >= total,
                "settings": {s: settings[s] for s in setting_order(settings)}}
+    if shard:
+        summary["shard"] = shard
+    method = f"{config['method']} (shard {shard['index']} of {shard['count']})" if shard else config["method"]
     _write_atomic(out / "summary.json", json.dumps(summary, indent=2))
-    entries = [{"method": config["method"], "dataset": config["dataset"], "summary": v,
+    entries = [{"method": method, "dataset": config["dataset"], "summary": v,
                 "label": "" if s == STORED else f"({s} pts)"} for s, v in summary["settings"].items()]
     _write_atomic(out / "table.md", table2(entries))
     curve = sweep_curve(summary)
     if curve:
-        sweep_plot(out / "sweep.png", {config["method"]: curve}, config["dataset"])
+        sweep_plot(out / "sweep.png", {method: curve}, config["dataset"])
     return summary
+
+
+def shard_record(run: Run, rows: list[dict]) -> dict | None:
+    """A shard's summary record: which shard, its images (``expected``) and those with a row for
+    every setting (``scored``), the benchmark's image count, the settings in the order run and the
+    images' names (what ``eval.run --merge`` checks and joins by); None for a run of all images."""
+    shard = run.config["shard"]
+    if not shard:
+        return None
+    done = {(r["setting"], r["name"]) for r in rows}
+    scored = sum(all((s, n) in done for s in run.request.settings) for n in run.names)
+    return {**shard, "expected": len(run.names), "scored": scored, "total": run.total,
+            "settings": list(run.request.settings), "names": run.names}
 
 
 def score(run: Run, method, rows: list[dict], done: set, todo: list[str]) -> None:
@@ -309,9 +346,9 @@ def score(run: Run, method, rows: list[dict], done: set, todo: list[str]) -> Non
         writer.close()
 
 
-def report(run: Run, summary: dict) -> None:
-    """Print ``table.md`` and one line per setting."""
-    print((run.request.out / "table.md").read_text())
+def report(out: Path, summary: dict) -> None:
+    """Print ``table.md``, one line per setting and the protocol (from ``summary``'s run record)."""
+    print((out / "table.md").read_text())
     for s, v in summary["settings"].items():
         names = ", ".join(list(v["not_evaluated"])[:5])
         bad = f", {len(v['not_evaluated'])} not evaluated: {names}" if v["not_evaluated"] else ""
@@ -319,9 +356,14 @@ def report(run: Run, summary: dict) -> None:
               f"(pooled {v['pooled_mae']:.4f} / {v['pooled_rmse']:.4f}), time per image: mean "
               f"{v['latency_mean_s'] * 1e3:.1f} ms, median {v['latency_median_s'] * 1e3:.1f} ms "
               f"(first call, with compilation: {v['latency_first_s'] * 1e3:.0f} ms){bad}")
-    used = f"; processed at {processing_label(run.resolution, run.processing_hw)}" \
-        if run.request.method != "interpolation" else ""
-    print(f"protocol: {run.protocol.name} ({run.protocol.description}){used}")
+    used = f"; processed at {processing_label(summary['processing_resolution'], summary['processing_size'])}" \
+        if summary["algorithm"] != "interpolation" else ""
+    protocol = summary.get("protocol") or {}
+    print(f"protocol: {protocol.get('name')} ({protocol.get('description', '')}){used}")
+    shard = summary.get("shard")
+    if shard:
+        print(f"shard {shard['index']} of {shard['count']}: {shard['scored']} of {shard['expected']} images scored; "
+              f"once all {shard['count']} are done, join them: python -m eval.run --merge SHARD_DIR ... --out DIR")
 
 
 def run(req: EvalRequest) -> dict:
@@ -334,6 +376,7 @@ def run(req: EvalRequest) -> dict:
         method = load_method(r)
         record_run(r)
         score(r, method, rows, done, todo)
-    summary = write_outputs(req.out, r.config, [x for x in rows if (x["setting"], x["name"]) in r.wanted], len(r.wanted))
-    report(r, summary)
+    rows = [x for x in rows if (x["setting"], x["name"]) in r.wanted]
+    summary = write_outputs(req.out, r.config, rows, len(r.wanted), shard_record(r, rows))
+    report(req.out, summary)
     return summary

@@ -222,6 +222,11 @@ def load_summaries(folders: list[Path]) -> list[dict]:
             raise ReportError(f"{f} has no summary.json (not an eval.run output folder, or not run yet)")
         s = read_json_object(path, ReportError)
         _check_summary(s, path)
+        shard = s.get("shard")
+        if shard is not None:  # one machine's share (eval.run --shard): its figures are not the benchmark's
+            which = f"shard {shard.get('index')} of {shard.get('count')}" if isinstance(shard, dict) else "a shard"
+            raise ReportError(f"{f} holds {which} of a benchmark, not its result: join the shards first "
+                              "(python -m eval.run --merge SHARD_DIR ... --out DIR) and report that folder")
         if not s.get("complete", False):
             print(f"warning: {f} is incomplete (interrupted run): its figures cover only the images done", file=sys.stderr)
         s["algorithm"] = s.get("algorithm") or ("interpolation" if s["method"] == "interpolation" else "ssd")

@@ -190,10 +190,11 @@ class RowWriter:
         self.file.close()
 
 
-def summarize(rows: list[dict]) -> dict:
+def summarize(rows: list[dict], compiled: int = 1) -> dict:
     """Per setting: MAE and RMSE averaged over images (Marigold-DC's convention: the reported RMSE is a
     mean of per-image RMSEs) and pooled over all valid pixels; images with no valid GT or a failed
-    prediction are counted and named, not silently dropped."""
+    prediction are counted and named, not silently dropped. ``compiled``: the first rows per setting
+    whose call compiled (a merge of N shards: N), timed apart from the mean (``latency_first_s``: their mean)."""
     out = {}
     for setting in dict.fromkeys(r["setting"] for r in rows):
         rs = [r for r in rows if r["setting"] == setting]
@@ -212,9 +213,9 @@ def summarize(rows: list[dict]) -> dict:
             "pooled_rmse": math.sqrt(sum(r["rmse"] ** 2 * r["n_pixels"] for r in ok) / n_pix) if n_pix else float("nan"),
             # The paper's runtime (Table 3) is the mean time per image; the first call, which compiles,
             # is reported apart.
-            "latency_mean_s": float(np.mean(lat[1:] if len(lat) > 1 else lat)) if lat else float("nan"),
-            "latency_median_s": float(np.median(lat[1:] if len(lat) > 1 else lat)) if lat else float("nan"),
-            "latency_first_s": lat[0] if lat else float("nan"),
+            "latency_mean_s": float(np.mean(lat[compiled:] or lat)) if lat else float("nan"),
+            "latency_median_s": float(np.median(lat[compiled:] or lat)) if lat else float("nan"),
+            "latency_first_s": (lat[0] if compiled == 1 else float(np.mean(lat[:compiled]))) if lat else float("nan"),
         }
     return out
 
