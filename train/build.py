@@ -19,6 +19,7 @@ from ssd_jax.configs import SSDConfig, config_from_dict
 from ssd_jax.models.build import init_params
 from ssd_jax.models.conditional_decoder import conditional_decoder_from_vae, has_condition_mask, with_condition_mask
 from ssd_jax.params import TEXT_TOKENS, inference_params
+from ssd_jax.runtime import hosts
 from ssd_jax.runtime.folders import staging_path
 from ssd_jax.sizes import format_size
 from ssd_jax.variants import LATE_FUSION, from_late_fusion
@@ -158,7 +159,12 @@ def synthetic_scenes(cfg: TrainConfig, root: Path) -> Path:
 def build_datasets(cfg: TrainConfig, workdir: Path):
     """(train datasets, weights, eval dataset or None)."""
     if cfg.data == "synthetic":
-        root = synthetic_scenes(cfg, Path(cfg.synthetic_dir) if cfg.synthetic_dir else workdir / "synthetic")
+        root = Path(cfg.synthetic_dir) if cfg.synthetic_dir else workdir / "synthetic"
+        if hosts.is_primary():  # process 0 writes them; the others check them once written
+            synthetic_scenes(cfg, root)
+        hosts.barrier(f"synthetic {root}")
+        if not hosts.is_primary():
+            synthetic_scenes(cfg, root)
         train = [Hypersim(root / "hypersim", "train", size=None),
                  VirtualKITTI2(root / "vkitti", crop=False, variations=cfg.vkitti_variations, cameras=cfg.vkitti_cameras)]
         return train, [cfg.hypersim_fraction, 1 - cfg.hypersim_fraction], Hypersim(root / "hypersim", "val", size=None)

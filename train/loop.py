@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import NamedSharding
@@ -71,9 +70,22 @@ class Session:
     def full_params(self) -> dict:
         return {**self.frozen, **self.trainable}
 
+    def eval_params(self) -> dict:
+        """The params the held-out evaluation runs with: in several processes, a copy on this one's
+        first device (each process evaluates alone; process 0 writes the files)."""
+        if jax.process_count() == 1:
+            return self.full_params()
+        return jax.device_put(hosts.host_copy(self.full_params()), jax.local_devices()[0])
+
     def train_state(self) -> dict:
         return {"trainable": self.trainable, "opt_state": self.opt_state,
-                "step": jnp.asarray(self.step, jnp.int32), "rng": self.rng}
+                "step": replicated(np.int32(self.step), self.data_sharding), "rng": self.rng}
+
+
+def replicated(value: np.ndarray, sharding: NamedSharding) -> jax.Array:
+    """``value`` (the same on every process) on every device of ``sharding``'s mesh, as Orbax saves it."""
+    full = NamedSharding(sharding.mesh, P())
+    return jax.make_array_from_callback(np.shape(value), full, lambda index: np.asarray(value)[index])
 
 
 def setup(cfg: TrainConfig, workdir: Path) -> Session:
@@ -102,16 +114,16 @@ def setup(cfg: TrainConfig, workdir: Path) -> Session:
     opt_state = jax.jit(tx.init)(trainable)
     # Commit every optimizer leaf to the mesh (replicated unless XLA sharded it like its param),
     # so the step's outputs have the same shardings as its inputs: one compilation, not two.
-    replicated = NamedSharding(mesh, P())
+    replicated_sharding = NamedSharding(mesh, P())
     opt_state = jax.device_put(opt_state, jax.tree_util.tree_map(
-        lambda x: x.sharding if isinstance(x.sharding, NamedSharding) else replicated, opt_state))
-    local_batch = cfg.micro_batch * jax.local_device_count()
-    it = training_iterator(datasets, weights, local_batch, cfg.seed + 1000 * jax.process_index(),
-                           (cfg.density_min, cfg.density_max), cfg.hflip, cfg.skip_corrupt, cfg.num_workers,
-                           interpolate=cfg.variant in INTERPOLATED)
+        lambda x: x.sharding if isinstance(x.sharding, NamedSharding) else replicated_sharding, opt_state))
+    local_batch = cfg.micro_batch * jax.local_device_count()  # this process's rows of each global batch
+    it = training_iterator(datasets, weights, local_batch, cfg.seed, (cfg.density_min, cfg.density_max), cfg.hflip,
+                           cfg.skip_corrupt, cfg.num_workers, interpolate=cfg.variant in INTERPOLATED,
+                           share=(jax.process_index(), jax.process_count()))
     return Session(cfg, workdir, ssd_config, SSDModel(ssd_config, cfg.dtype, remat=cfg.remat),
                    SSDModel(ssd_config, cfg.dtype), tx, frozen, NamedSharding(mesh, P("data")), ckpts, it, eval_set,
-                   local_batch, trainable, opt_state, jax.random.PRNGKey(cfg.seed))
+                   local_batch, trainable, opt_state, replicated(np.asarray(jax.random.PRNGKey(cfg.seed)), replicated_sharding))
 
 
 def restore(s: Session) -> int:
@@ -126,7 +138,13 @@ def restore(s: Session) -> int:
         changed = config_differences(meta.get("config", {}), s.cfg)
         if changed:
             log.warning("resuming with a config that differs from the checkpoint's: %s", "; ".join(changed))
-        print(f"resuming from step {s.step} ({s.ckpts.directory / str(latest)})", flush=True)
+        saved_on = meta.get("devices")
+        if isinstance(saved_on, int) and saved_on != jax.device_count():
+            log.warning("the run was saved on %d devices and resumes on %d: the global batch changes from %d to %d "
+                        "samples (micro_batch x accumulation x devices)", saved_on, jax.device_count(),
+                        s.cfg.micro_batch * s.cfg.accumulation * saved_on, s.cfg.effective_batch)
+        if hosts.is_primary():
+            print(f"resuming from step {s.step} ({s.ckpts.directory / str(latest)})", flush=True)
     s.start_step = s.step
     return s.step
 
@@ -175,9 +193,10 @@ def evaluate_initial(s: Session) -> dict:
         prev = read_record(path, "the initial model's scores") or {}
         return {k: v for k, v in prev.items() if k.startswith("init") and isinstance(v, dict)}
     t0 = time.perf_counter()
-    ev = evaluate_modes(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes, examples=0)
+    ev = evaluate_modes(s.eval_model, s.eval_params(), s.eval_set, cfg.synthetic_eval_scenes, examples=0)
     entries = {"start_step": 0, "init": ev.get("condition", {}), "init_zero_condition": _zero_scores(ev)}
-    _write_atomic(path, json.dumps(entries))
+    if hosts.is_primary():
+        _write_atomic(path, json.dumps(entries))
     log.info("evaluated the initial model (%.0f s)", time.perf_counter() - t0)
     return {k: v for k, v in entries.items() if k.startswith("init")}
 
@@ -231,16 +250,19 @@ def train_loop(s: Session) -> dict:
 
     cfg = s.cfg
     step_fn = jax.jit(make_train_step(s.model, s.tx), donate_argnums=(0, 1))
-    metrics_log = MetricsLog(s.workdir, s.step)
-    bar = tqdm(total=cfg.steps, initial=s.step, disable=not cfg.progress, dynamic_ncols=True, desc="train")
+    primary = hosts.is_primary()  # the one process that logs
+    metrics_log = MetricsLog(s.workdir, s.step) if primary else None
+    bar = tqdm(total=cfg.steps, initial=s.step, disable=not (cfg.progress and primary), dynamic_ncols=True, desc="train")
     losses, first_loss, skipped_total = [], None, 0
     t0 = t_last = time.perf_counter()
     samples = 0
     saved = s.step
+    meta = {"config": to_dict(cfg), "devices": jax.device_count()}
     with _StopRequests() as stop:
         try:
             for opt_step in range(s.step, cfg.steps):
-                if stop.signum is not None:
+                stopping = hosts.largest(stop.signum or 0)  # a signal to any process stops all at this boundary
+                if stopping:
                     break
                 for _ in range(cfg.accumulation):
                     local = next(s.iterator)
@@ -257,25 +279,30 @@ def train_loop(s: Session) -> dict:
                     rate = samples / (now - t_last)
                     t_last, samples = now, 0
                     values = {"loss": loss, "grad_norm": float(m["grad_norm"]), "samples_per_s": rate,
-                              **current_lrs(cfg, opt_step), "skipped_samples": skipped_total}
-                    metrics_log.write(done, values)
+                              **current_lrs(cfg, opt_step), "skipped_samples": hosts.total(skipped_total)}
+                    if metrics_log is not None:
+                        metrics_log.write(done, values)
                     lr = values.get("lr_decoder", values["lr_unet"])
                     bar.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{rate:.1f}")
                 bar.update(1)
                 if cfg.eval_every and done % cfg.eval_every == 0 and done != cfg.steps:
-                    ev = evaluate(s.eval_model, s.full_params(), s.eval_set, cfg.synthetic_eval_scenes)
-                    metrics_log.write(done, {f"eval_{k}": v for k, v in _scores(ev).items()})
+                    ev = evaluate(s.eval_model, s.eval_params(), s.eval_set, cfg.synthetic_eval_scenes)
+                    if metrics_log is not None:
+                        metrics_log.write(done, {f"eval_{k}": v for k, v in _scores(ev).items()})
                 if done % cfg.save_every == 0 or done == cfg.steps:
-                    s.ckpts.save(done, s.train_state(), s.iterator.get_state(), {"config": to_dict(cfg)})
+                    s.ckpts.save(done, s.train_state(), s.iterator.get_state(), meta)
                     saved = done
-            if stop.signum is not None:
+            else:
+                stopping = hosts.largest(stop.signum or 0)  # a signal during the last step
+            if stopping:
                 if s.step != saved:
-                    s.ckpts.save(s.step, s.train_state(), s.iterator.get_state(), {"config": to_dict(cfg)})
-                raise Stopped(s.step, stop.signum)
+                    s.ckpts.save(s.step, s.train_state(), s.iterator.get_state(), meta)
+                raise Stopped(s.step, stopping)
         finally:
             bar.close()
             s.ckpts.close()
-            metrics_log.close()
+            if metrics_log is not None:
+                metrics_log.close()
     log.info("trained %d steps (%.0f s)", cfg.steps - s.start_step, time.perf_counter() - t0)
     return {"loss_first": first_loss, "loss_last_10": float(np.mean(losses[-10:])) if losses else None,
             "skipped_samples": skipped_total}
@@ -285,7 +312,7 @@ def evaluate_final(s: Session) -> dict:
     """Held-out scores of the trained model with and without the condition (one pass), with the
     conditioned model's MAE per scene (``maes``), and ``predictions.png`` of its first held-out scenes."""
     t0 = time.perf_counter()
-    ev = evaluate_modes(s.eval_model, s.full_params(), s.eval_set, s.cfg.synthetic_eval_scenes)
+    ev = evaluate_modes(s.eval_model, s.eval_params(), s.eval_set, s.cfg.synthetic_eval_scenes)
     if ev.get("examples") and hosts.is_primary():
         save_predictions_png(s.workdir / "predictions.png", ev["examples"])
     log.info("evaluated the trained model (%.0f s)", time.perf_counter() - t0)
@@ -298,8 +325,8 @@ def export(s: Session) -> Path:
     synthetic scenes records their longer side as its processing resolution (the tools' default for
     it); one trained on Hypersim and Virtual KITTI records none, so the tools use Marigold's 768."""
     path = s.workdir / "export"
-    save_checkpoint(path, {**s.frozen, **jax.device_get(s.trainable)}, s.ssd_config, overwrite=True,
-                    processing_resolution=trained_resolution(s.cfg))
+    params = hosts.host_copy(s.full_params())  # a sharded param gathered from every process
+    save_checkpoint(path, params, s.ssd_config, overwrite=True, processing_resolution=trained_resolution(s.cfg))
     return path
 
 
@@ -376,7 +403,7 @@ def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False, force: bool =
     lock = locks.exclusive(workdir, "train.run") if hosts.is_primary() else contextlib.nullcontext()
     with lock:  # first: a run still setting up has not marked its workdir yet
         existed = workdir.exists()
-        fresh = claim_workdir(workdir, force)
+        fresh = hosts.from_primary(claim_workdir(workdir, force))  # the others may find process 0's mark already
         if fresh and hosts.is_primary():  # new or empty: this run's from now on (a kill in setup leaves it resumable)
             workdir.mkdir(parents=True, exist_ok=True)
             (workdir / MARK).write_text(MARK_TEXT)
@@ -406,5 +433,7 @@ def _run_phases(s: Session, start: int, redo_final: bool) -> dict:
     summary.update(evaluate_final(s))
     summary.update({"steps": s.cfg.steps, "export": str(export(s)), "processing_resolution": trained_resolution(s.cfg),
                     "eval_scenes": min(s.cfg.synthetic_eval_scenes, len(s.eval_set)) if s.eval_set is not None else 0})
-    _write_atomic(workdir / "summary.json", json.dumps(summary, indent=2))
+    if hosts.is_primary():
+        _write_atomic(workdir / "summary.json", json.dumps(summary, indent=2))
+    hosts.barrier(f"summary {workdir}")
     return summary

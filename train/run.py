@@ -5,6 +5,7 @@
 
 ``demo`` (default): a tiny random-init model on built-in synthetic scenes, minutes on a CPU.
 ``paper``: from a converted checkpoint on Hypersim + Virtual KITTI 2 with the paper's recipe.
+``--distributed``: one process per host of a multi-host run (docs/distributed.md), all on one workdir.
 Everything is written under ``--workdir``: ``checkpoints/`` (Orbax, resumable: run the same
 command again), ``metrics.jsonl``, ``tb/`` (TensorBoard), ``predictions.png``, ``export/``
 (an inference checkpoint for ``python -m ssd_jax.infer``) and ``summary.json``.
@@ -13,15 +14,15 @@ command again), ``metrics.jsonl``, ``tb/`` (TensorBoard), ``predictions.png``, `
 from __future__ import annotations
 
 import argparse
+import logging
 import shlex
 import signal
 import sys
+import traceback
 from pathlib import Path
 
-import jax
-
 from ssd_jax.checkpoint import CheckpointError
-from ssd_jax.runtime import compile_cache, cpu_process
+from ssd_jax.runtime import compile_cache, cpu_process, distributed, hosts
 from ssd_jax.runtime.cli_logging import setup_logging
 from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.locks import LockedError
@@ -100,7 +101,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", help="converted ssd-jax checkpoint to start from")
     p.add_argument("--hypersim", help="Hypersim root (Marigold preprocessed: train/filename_meta_train.csv)")
     p.add_argument("--vkitti", help="Virtual KITTI 2 root")
-    p.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() (multi-host)")
+    g = p.add_argument_group("several processes (docs/distributed.md)")
+    g.add_argument("--distributed", action="store_true",
+                   help="one process of a multi-host run: JAX detects the cluster (Slurm, Open MPI, a TPU pod, its "
+                        "JAX_COORDINATOR_ADDRESS...) unless the next three are given (they imply --distributed)")
+    g.add_argument("--coordinator", metavar="HOST:PORT", help="process 0's address, the same on every process")
+    g.add_argument("--num-processes", type=int, metavar="N", help="how many processes the run has")
+    g.add_argument("--process-id", type=int, metavar="I", help="this process's id, 0..N-1 (0 writes the workdir's files)")
+    g.add_argument("--heartbeat-timeout", type=float, default=60.0, metavar="S",
+                   help="a process silent this long is gone, and the others stop (default: %(default)s s)")
+    g.add_argument("--join-timeout", type=float, default=300.0, metavar="S",
+                   help="every process must join within this (default: %(default)s s)")
     p.add_argument("overrides", nargs="*", help="key=value config overrides, e.g. steps=100 micro_batch=4")
     p.add_argument("--redo-final", action="store_true",
                    help="a finished run: evaluate and export it again (otherwise it only prints its summary)")
@@ -125,13 +136,42 @@ def _raise_signalled(signum, frame):
     raise _Signalled(signum)
 
 
+_failure: list[str] = []  # this process's error line, told to the other processes of a distributed run
+
+
+def _error(line: str) -> int:
+    print(f"error: {line}", file=sys.stderr, flush=True)
+    _failure.append(line)
+    return 2
+
+
 def main(argv=None, *, restart_for_cpu: bool = False) -> int:
-    """``restart_for_cpu``: the command-line entry point's (``cpu_process``), once the command line is checked."""
+    """``restart_for_cpu``: the command-line entry point's (``cpu_process``), once the command line is checked.
+    In a distributed run, a process that stops on an error tells the others (which then stop too) and
+    ends at once; those that finish, or stop together at a signal, end normally."""
     before = signal.signal(signal.SIGTERM, _raise_signalled)  # the training loop defers it to a step boundary
+    _failure.clear()
     try:
-        return _main(argv, restart_for_cpu)
+        code = _main(argv, restart_for_cpu)
+    except BaseException as e:
+        if not distributed.active():
+            raise
+        if isinstance(e, SystemExit) and isinstance(e.code, str):  # a refusal from the build ("error: ...")
+            print(e.code, file=sys.stderr, flush=True)
+            distributed.report_failure(e.code.removeprefix("error: "))
+            distributed.exit_now(2)
+        if distributed.peers_alive():  # else the watchdog ends this process, naming the one gone
+            traceback.print_exc()
+        distributed.report_failure(f"{type(e).__name__}: {e}".splitlines()[0])
+        distributed.exit_now(1)
     finally:
         signal.signal(signal.SIGTERM, before)
+    if distributed.active():
+        if _failure:
+            distributed.report_failure(_failure[-1])
+            distributed.exit_now(code)
+        distributed.finish()
+    return code
 
 
 def _main(argv, restart_for_cpu: bool) -> int:
@@ -154,29 +194,48 @@ def _main(argv, restart_for_cpu: bool) -> int:
     except WorkdirError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    try:
+        launch = _launch(args)
+    except distributed.LaunchError as e:
+        p.error(str(e))
     if restart_for_cpu:
         cpu_process.reexec_with_cpu_settings(differentiates=True, verbose=args.verbose)  # training: the kept heap only
-    if args.distributed:
-        jax.distributed.initialize()
+    if launch is not None:
+        try:
+            distributed.initialize(launch, args.verbose)
+        except distributed.LaunchError as e:
+            return _error(str(e))
+        if not hosts.is_primary():  # process 0 logs the run; the others only their warnings and errors
+            logging.getLogger("train").setLevel(logging.WARNING)
     compile_cache.enable()
     try:
         summary = run(cfg, workdir, args.redo_final, args.force)
     except Stopped as e:
-        print(str(e), flush=True)
+        if hosts.is_primary():
+            print(str(e), flush=True)
         return 128 + e.signum
     except (KeyboardInterrupt, _Signalled) as e:
         print("stopped before a checkpoint of the step reached was saved (while setting up, evaluating, exporting, "
               "or at a second Ctrl-C); the checkpoints saved before are kept: rerun the same command to resume",
               flush=True)
+        name = signal.Signals(getattr(e, "signum", signal.SIGINT)).name
+        _failure.append(f"{name} while setting up, evaluating or exporting")
         return 128 + getattr(e, "signum", signal.SIGINT)
     except (TrainCheckpointError, CheckpointError, WorkdirError, DataError, LockedError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return _error(str(e))
     except OSError as e:  # an unwritable or full workdir outside a checkpoint save
-        print(f"error: {os_error_line(e)}", file=sys.stderr)
-        return 2
-    print_summary(summary, cfg)
+        return _error(os_error_line(e))
+    if hosts.is_primary():
+        print_summary(summary, cfg)
     return 0
+
+
+def _launch(args) -> distributed.Launch | None:
+    """How this process joins a distributed run; None for a run of one process."""
+    if not (args.distributed or args.coordinator or args.num_processes is not None or args.process_id is not None):
+        return None
+    return distributed.Launch(args.coordinator, args.num_processes, args.process_id,
+                              args.heartbeat_timeout, args.join_timeout)
 
 
 if __name__ == "__main__":

@@ -62,21 +62,27 @@ class LoadAugment(grain.transforms.RandomMap):
 
 
 def dataset_stream(dataset, batch_size: int, seed: int, density: tuple[float, float], hflip: bool = True,
-                   skip_corrupt: bool = False, interpolate: bool = False) -> grain.MapDataset:
-    """Infinite shuffled (per epoch) batches of one dataset."""
+                   skip_corrupt: bool = False, interpolate: bool = False, share: tuple[int, int] = (0, 1)) -> grain.MapDataset:
+    """Infinite shuffled (per epoch) batches of one dataset. ``share`` (process index, count): a
+    global batch is ``count`` consecutive batches of ``batch_size`` samples, and this process loads
+    only its own, the ``index``-th, so the global batches do not depend on how many processes share them."""
     if len(dataset) == 0:
         raise DataError(f"{dataset.name}: no samples")
     ds = grain.MapDataset.range(len(dataset)).shuffle(seed=seed).repeat()
     ds = ds.random_map(LoadAugment(dataset, density, hflip, skip_corrupt, interpolate), seed=seed + 1)
-    return ds.batch(batch_size, drop_remainder=True)
+    index, count = share
+    return ds.batch(batch_size, drop_remainder=True)[index::count]
 
 
 def training_iterator(datasets: Sequence, weights: Sequence[float], batch_size: int, seed: int,
                       density: tuple[float, float], hflip: bool = True, skip_corrupt: bool = False,
-                      num_workers: int = 0, interpolate: bool = False):
+                      num_workers: int = 0, interpolate: bool = False, share: tuple[int, int] = (0, 1)):
     """Batches of whole datasets mixed by ``weights`` (e.g. Hypersim 0.9, VKITTI 0.1); an
-    iterator with ``get_state()`` / ``set_state()``. ``interpolate``: batches hold ``interpolated``."""
-    streams = [dataset_stream(d, batch_size, seed + 7 * i, density, hflip, skip_corrupt, interpolate)
+    iterator with ``get_state()`` / ``set_state()``. ``interpolate``: batches hold ``interpolated``.
+    ``share``: (process index, count), this process's ``batch_size`` rows of each global batch of
+    ``count x batch_size`` (:func:`dataset_stream`); the state (the number of global batches read)
+    is the same on every process and restores under any count."""
+    streams = [dataset_stream(d, batch_size, seed + 7 * i, density, hflip, skip_corrupt, interpolate, share)
                for i, d in enumerate(datasets)]
     mixed = streams[0] if len(streams) == 1 else grain.MapDataset.mix(streams, list(weights))
     it = mixed.to_iter_dataset()
