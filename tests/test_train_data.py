@@ -102,6 +102,25 @@ def test_mixing_sparsity_flip_and_resumable_state(tmp_path):
     assert not np.any(batch["sparse"] & ~batch["valid"])
 
 
+def test_processes_load_their_rows_of_the_same_global_batches(tmp_path):
+    """Two processes' shares of each global batch, side by side, are one process's batch of both
+    (mixed datasets, per-sample randomness and all); the state of either restores under any count."""
+    write_hypersim_layout(tmp_path / "h", "train", 12, 16, 24)
+    write_vkitti_layout(tmp_path / "v", 4, 20, 30)
+    sets = [Hypersim(tmp_path / "h", "train", size=None), VirtualKITTI2(tmp_path / "v", crop=False)]
+    whole = training_iterator(sets, [0.9, 0.1], 4, 0, (0.0016, 0.05))
+    shares = [training_iterator(sets, [0.9, 0.1], 2, 0, (0.0016, 0.05), share=(i, 2)) for i in range(2)]
+    for _ in range(12):
+        batch, parts = next(whole), [next(it) for it in shares]
+        for k in batch:
+            np.testing.assert_array_equal(batch[k], np.concatenate([p[k] for p in parts]))
+    assert shares[0].get_state() == shares[1].get_state() == whole.get_state()
+    one = training_iterator(sets, [0.9, 0.1], 4, 0, (0.0016, 0.05))
+    one.set_state(shares[1].get_state())  # a run of 2 processes resumed in 1
+    batch, parts = next(one), [next(it) for it in shares]
+    np.testing.assert_array_equal(batch["rgb"], np.concatenate([p["rgb"] for p in parts]))
+
+
 def test_random_horizontal_flip(tmp_path):
     write_hypersim_layout(tmp_path, "train", 1, 16, 24)
     ds = Hypersim(tmp_path, "train", size=None)

@@ -1,4 +1,5 @@
-"""train.run: exact resume after SIGKILL and SIGTERM, data-parallel equivalence, config overrides."""
+"""train.run: data-parallel equivalence, config overrides, checkpoints (the exact resume after SIGKILL
+and SIGTERM: tests/test_distributed.py)."""
 
 import json
 import os
@@ -6,7 +7,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
@@ -32,20 +32,6 @@ def _two_cpu_devices() -> dict:
     """This environment with two CPU devices (the suite's XLA_FLAGS kept)."""
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
     return {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
-
-
-def _restore(workdir, step):
-    import orbax.checkpoint as ocp
-
-    with ocp.CheckpointManager(Path(workdir).resolve() / "checkpoints") as m:
-        out = m.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(), data=ocp.args.JsonRestore()))
-    return out["state"], out["data"]
-
-
-def _leaves(tree):
-    import jax
-
-    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
 
 def test_overrides_and_presets():
@@ -115,73 +101,6 @@ def test_mask_variant_trains_exports_and_an_old_run_resumes_as_it(tmp_path, capl
     loop.record_config(session)  # written once the restore has passed, with the config the run resumed as
     assert json.loads((tmp_path / "w" / "config.json").read_text())["condition_mask"] is True
     session.ckpts.close()
-
-
-def _wait_for(proc, ready, what):
-    deadline = time.time() + 600
-    while not ready() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    assert proc.poll() is None, f"the run ended before {what}: " + proc.communicate()[0]
-    assert ready(), f"no {what} in 600 s"
-
-
-def _logged_steps(workdir):
-    metrics = workdir / "metrics.jsonl"
-    lines = metrics.read_text().splitlines() if metrics.is_file() else []
-    return [json.loads(x)["step"] for x in lines if x.endswith("}")]
-
-
-def test_resume_after_sigkill_and_sigterm_is_exact(tmp_path):
-    """One run killed (SIGKILL) after its first checkpoint, resumed, stopped (SIGTERM) mid-way,
-    resumed again: its final state equals an uninterrupted run's, bit for bit."""
-    synth = tmp_path / "synthetic"
-    common = ["steps=36", "save_every=12", f"synthetic_dir={synth}"]
-    full = _run(tmp_path / "full", *common)
-    assert full.returncode == 0, full.stdout + full.stderr
-    assert "held-out, trained" in full.stdout
-
-    run = tmp_path / "killed"
-    proc = _run(run, *common, wait=False)
-    ckpt = run / "checkpoints" / "12"
-    _wait_for(proc, lambda: (ckpt / "_CHECKPOINT_METADATA").exists(), "its first checkpoint")
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert ckpt.is_dir(), "the first run did not reach its first checkpoint"
-    assert not (run / "checkpoints" / "24").exists(), "killed too late to test resume"
-
-    # Resumed from 12, SIGTERM once it has logged a later step. Rows the killed run logged after
-    # 12 are dropped first (the file replaced): until then they do not count.
-    metrics = run / "metrics.jsonl"
-    dropped_none, inode = max(_logged_steps(run), default=0) <= 12, metrics.stat().st_ino
-    proc = _run(run, *common, wait=False)
-    _wait_for(proc, lambda: (dropped_none or metrics.stat().st_ino != inode) and max(_logged_steps(run), default=0) > 12,
-              "a step after the resume was logged")
-    proc.send_signal(signal.SIGTERM)
-    out, _ = proc.communicate(timeout=600)
-    assert "resuming from step 12" in out and "differs" not in out, out
-    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in out, out
-    stopped = int(out.split("stopped at step ")[1].split(";")[0])
-    assert f"stopped at step {stopped}; rerun the same command to resume" in out and 12 < stopped < 36
-    assert stopped % 12, "stopped on a periodic save: the save on SIGTERM went untested"
-    state, _ = _restore(run, stopped)
-    assert int(state["step"]) == stopped
-
-    resumed = _run(run, *common)
-    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
-    assert f"resuming from step {stopped}" in resumed.stdout
-    assert "differs" not in resumed.stdout + resumed.stderr
-    assert (run / "predictions.png").is_file()  # drawn from the trained model alone, also after a resume
-    assert not (run / "init_examples.npz").exists()
-    logged = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]  # every row whole
-    assert logged == sorted(set(logged)) and logged[-1] == 36, logged  # no step logged twice
-    again = _run(tmp_path / "full", *common)  # a finished run
-    assert again.returncode == 0 and "is finished (step 36 of 36): nothing to do" in again.stdout, again.stdout
-
-    a_state, a_data = _restore(tmp_path / "full", 36)
-    b_state, b_data = _restore(run, 36)
-    assert a_data == b_data
-    for x, y in zip(_leaves(a_state), _leaves(b_state), strict=True):
-        np.testing.assert_array_equal(x, y)
 
 
 def test_interrupted_save_is_ignored(tmp_path):

@@ -39,8 +39,9 @@ class LaunchError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class Launch:
-    """How this process joins a run: all three of ``coordinator`` (``HOST:PORT``, process 0's),
-    ``num_processes`` and ``process_id``, or none (JAX detects them); timeouts in seconds."""
+    """How this process joins a run: ``coordinator`` (``HOST:PORT``, process 0's; else JAX's
+    ``JAX_COORDINATOR_ADDRESS``) with ``num_processes`` and ``process_id``, or none of them (JAX
+    detects the cluster); timeouts in seconds."""
 
     coordinator: str | None = None
     num_processes: int | None = None
