@@ -51,10 +51,17 @@ def step_seconds(workdir: Path, global_batch: int) -> float:
 def _run(cmds: list[list[str]], env: dict) -> None:
     procs = [subprocess.Popen(c, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
              for c in cmds]
-    for p in procs:
-        _, err = p.communicate()
-        if p.returncode:
-            raise SystemExit(f"error: a run failed (exit {p.returncode}): {err.strip().splitlines()[-1] if err.strip() else ''}")
+    try:
+        for p in procs:
+            _, err = p.communicate()
+            if p.returncode:
+                last = err.strip().splitlines()[-1] if err.strip() else ""
+                raise SystemExit(f"error: a run failed (exit {p.returncode}): {last}")
+    finally:
+        for p in procs:  # the others of a failed run
+            if p.poll() is None:
+                p.kill()
+                p.wait()
 
 
 def main(argv=None) -> int:

@@ -220,6 +220,7 @@ def test_killed_and_stopped_runs_resume_exactly_in_one_process_or_two(reference,
     assert f"resuming from step {second}" in again.out(0) and "Traceback" not in again.err(0) + again.err(1)
     stopped = int(again.out(0).split("stopped at step ")[1].split(";")[0])
     assert second < stopped <= STEPS and _saved(workdir, stopped) and not _saved(workdir, stopped + 1)
+    assert stopped % SAVE_EVERY, "stopped on a periodic save: the save on the signal went untested"
 
     finished = _one_process(workdir)
     assert finished.returncode == 0, finished.stdout + finished.stderr

@@ -46,7 +46,7 @@ def _damaged(error: BaseException) -> bool:
     seen = set()
     while error is not None and id(error) not in seen:
         seen.add(id(error))
-        if isinstance(error, (FileNotFoundError, EOFError)) or "json" in type(error).__name__.lower():
+        if isinstance(error, (FileNotFoundError, EOFError, TrainCheckpointError)) or "json" in type(error).__name__.lower():
             return True
         if any(k in str(error).lower() for k in _DAMAGE) and "tree structure" not in str(error).lower():
             return True
@@ -146,19 +146,26 @@ class TrainCheckpoints:
         steps = sorted(self.manager.all_steps(), reverse=True)
         for step in steps:
             try:
-                return (step, *self.restore(step, like_state))
-            except Exception as e:  # Orbax raises many types for missing or truncated files
-                if config is None:
-                    changed = None if _damaged(e) else ["the training state"]
-                else:  # by the stored config: without Orbax's tree metadata a changed tree reads as a missing file
-                    changed = self._state_changes(step, config)
-                if changed:
-                    reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-                    raise TrainCheckpointError(
-                        f"training checkpoint {self.directory / str(step)} does not restore into this run's training "
-                        f"state ({type(e).__name__}: {reason}): this command changed {'; '.join(changed)}; rerun with "
-                        "the original command or use another --workdir") from None
-                self._set_aside(step, e)
+                restored, e = (step, *self.restore(step, like_state)), None
+            except Exception as error:  # Orbax raises many types for missing or truncated files
+                restored, e = None, error
+            # Each process reads its own shards: one that fails fails the step on all (they then
+            # set it aside together, meeting at the same barrier).
+            if hosts.all_agree(e is None):
+                return restored
+            if e is None:
+                e = TrainCheckpointError(f"another process could not read step {step}")
+            if config is None:
+                changed = None if _damaged(e) else ["the training state"]
+            else:  # by the stored config: without Orbax's tree metadata a changed tree reads as a missing file
+                changed = self._state_changes(step, config)
+            if changed:
+                reason = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+                raise TrainCheckpointError(
+                    f"training checkpoint {self.directory / str(step)} does not restore into this run's training "
+                    f"state ({type(e).__name__}: {reason}): this command changed {'; '.join(changed)}; rerun with "
+                    "the original command or use another --workdir") from None
+            self._set_aside(step, e)
         if steps:
             raise self._none_readable(steps)
         return None

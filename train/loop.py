@@ -138,15 +138,24 @@ def restore(s: Session) -> int:
         changed = config_differences(meta.get("config", {}), s.cfg)
         if changed:
             log.warning("resuming with a config that differs from the checkpoint's: %s", "; ".join(changed))
-        saved_on = meta.get("devices")
-        if isinstance(saved_on, int) and saved_on != jax.device_count():
-            log.warning("the run was saved on %d devices and resumes on %d: the global batch changes from %d to %d "
-                        "samples (micro_batch x accumulation x devices)", saved_on, jax.device_count(),
-                        s.cfg.micro_batch * s.cfg.accumulation * saved_on, s.cfg.effective_batch)
+        saved_batch = _saved_global_batch(meta)
+        if saved_batch is not None and saved_batch != s.cfg.effective_batch and hosts.is_primary():
+            log.warning("the run was saved with a global batch of %d samples and resumes with %d (micro_batch x "
+                        "accumulation x %d devices): set micro_batch or accumulation to keep it", saved_batch,
+                        s.cfg.effective_batch, jax.device_count())
         if hosts.is_primary():
             print(f"resuming from step {s.step} ({s.ckpts.directory / str(latest)})", flush=True)
     s.start_step = s.step
     return s.step
+
+
+def _saved_global_batch(meta: dict) -> int | None:
+    """The global batch a checkpoint was trained with (None for one saved before it was recorded)."""
+    config, devices = meta.get("config", {}), meta.get("devices")
+    try:
+        return int(config["micro_batch"]) * int(config["accumulation"]) * int(devices)
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def record_config(s: Session) -> None:
@@ -305,7 +314,7 @@ def train_loop(s: Session) -> dict:
                 metrics_log.close()
     log.info("trained %d steps (%.0f s)", cfg.steps - s.start_step, time.perf_counter() - t0)
     return {"loss_first": first_loss, "loss_last_10": float(np.mean(losses[-10:])) if losses else None,
-            "skipped_samples": skipped_total}
+            "skipped_samples": hosts.total(skipped_total)}
 
 
 def evaluate_final(s: Session) -> dict:
@@ -383,13 +392,14 @@ def claim_workdir(workdir: Path, force: bool = False) -> bool:
 
 
 def _remove_new_workdir(workdir: Path, existed: bool) -> None:
-    """A run refused before it trained, in a folder that was new or empty: leave it as it was."""
+    """A run refused before it trained, in a folder that was new or empty: leave it as it was.
+    Process 0 alone, and no barrier: on an error path the others may be anywhere (they stop when
+    they learn that this process stopped)."""
     if hosts.is_primary() and workdir.is_dir():
         for entry in workdir.iterdir():
             shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
         if not existed:
             workdir.rmdir()
-    hosts.barrier(f"clean {workdir}")
 
 
 def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False, force: bool = False) -> dict:
@@ -403,7 +413,7 @@ def run(cfg: TrainConfig, workdir: Path, redo_final: bool = False, force: bool =
     lock = locks.exclusive(workdir, "train.run") if hosts.is_primary() else contextlib.nullcontext()
     with lock:  # first: a run still setting up has not marked its workdir yet
         existed = workdir.exists()
-        fresh = hosts.from_primary(claim_workdir(workdir, force))  # the others may find process 0's mark already
+        fresh = hosts.from_primary(claim_workdir(workdir, force))  # process 0's answer: it decides, and cleans up
         if fresh and hosts.is_primary():  # new or empty: this run's from now on (a kill in setup leaves it resumable)
             workdir.mkdir(parents=True, exist_ok=True)
             (workdir / MARK).write_text(MARK_TEXT)
@@ -423,8 +433,9 @@ def _run_phases(s: Session, start: int, redo_final: bool) -> dict:
     workdir = s.workdir
     done = read_record(workdir / "summary.json", "the summary") if start >= s.cfg.steps else None
     if done is not None and (workdir / "export").is_dir() and not redo_final:
-        print(f"the run in {workdir} is finished (step {start} of {s.cfg.steps}): nothing to do "
-              "(--redo-final evaluates and exports it again)", flush=True)
+        if hosts.is_primary():
+            print(f"the run in {workdir} is finished (step {start} of {s.cfg.steps}): nothing to do "
+                  "(--redo-final evaluates and exports it again)", flush=True)
         s.ckpts.close()
         return done
     summary: dict = {"start_step": start}

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from ssd_jax.checkpoint import CheckpointError
 from ssd_jax.runtime import compile_cache, cpu_process, distributed, hosts
-from ssd_jax.runtime.cli_logging import setup_logging
+from ssd_jax.runtime.cli_logging import OWN_LOGGERS, setup_logging
 from ssd_jax.runtime.errors import os_error_line
 from ssd_jax.runtime.locks import LockedError
 from ssd_jax.runtime.paths import check_apart
@@ -156,10 +156,11 @@ def main(argv=None, *, restart_for_cpu: bool = False) -> int:
     except BaseException as e:
         if not distributed.active():
             raise
-        if isinstance(e, SystemExit) and isinstance(e.code, str):  # a refusal from the build ("error: ...")
-            print(e.code, file=sys.stderr, flush=True)
-            distributed.report_failure(e.code.removeprefix("error: "))
-            distributed.exit_now(2)
+        if isinstance(e, SystemExit):  # a refusal from the build ("error: ..."), or an exit code
+            if isinstance(e.code, str):
+                print(e.code, file=sys.stderr, flush=True)
+            distributed.report_failure(e.code.removeprefix("error: ") if isinstance(e.code, str) else f"exit code {e.code}")
+            distributed.exit_now(2 if isinstance(e.code, str) else int(e.code or 0))
         if distributed.peers_alive():  # else the watchdog ends this process, naming the one gone
             traceback.print_exc()
         distributed.report_failure(f"{type(e).__name__}: {e}".splitlines()[0])
@@ -206,7 +207,8 @@ def _main(argv, restart_for_cpu: bool) -> int:
         except distributed.LaunchError as e:
             return _error(str(e))
         if not hosts.is_primary():  # process 0 logs the run; the others only their warnings and errors
-            logging.getLogger("train").setLevel(logging.WARNING)
+            for name in ("", *OWN_LOGGERS):
+                logging.getLogger(name).setLevel(logging.WARNING)
     compile_cache.enable()
     try:
         summary = run(cfg, workdir, args.redo_final, args.force)

@@ -80,6 +80,9 @@ def initialize(launch: Launch, verbose: bool = False) -> None:
     that cannot join within ``join_timeout`` (the coordinator unreachable, a process missing) ends
     with one line naming the address, exit code 2; so does a launch without a cluster to detect."""
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # JAX's preemption service would take SIGTERM from Python's handler (a C++ one, for the whole
+    # run); train.run stops all processes at one step on a signal itself.
+    jax.config.update("jax_enable_preemption_service", False)
     address = launch.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
     timer = threading.Timer(launch.join_timeout, _not_joined, (launch, address))
     timer.daemon = True
@@ -103,18 +106,24 @@ def initialize(launch: Launch, verbose: bool = False) -> None:
         _watchdog.start()
 
 
+_stderr_filter = None  # the fatal_line process
+
+
 def _filter_stderr(process: int, count: int, verbose: bool) -> None:
-    """This process's stderr (fd 2, for Python and C++ alike) through :mod:`.fatal_line`."""
+    """This process's stderr (fd 2, for Python and C++ alike) through :mod:`.fatal_line`, in a
+    session of its own (a Ctrl-C to the terminal's process group does not reach it; it ignores
+    SIGTERM too, and ends when this process has closed fd 2)."""
     import subprocess
     from pathlib import Path
 
+    global _stderr_filter
     script = Path(__file__).with_name("fatal_line.py")
     sys.stderr.flush()
-    watcher = subprocess.Popen([sys.executable, "-I", str(script), str(process), str(count), *(["--verbose"] * verbose)],
-                               stdin=subprocess.PIPE,
-                               stdout=sys.__stderr__.fileno(), stderr=sys.__stderr__.fileno(), close_fds=True)
-    os.dup2(watcher.stdin.fileno(), 2)
-    watcher.stdin.close()  # fd 2 holds the pipe now: the watcher ends when this process has exited
+    _stderr_filter = subprocess.Popen(
+        [sys.executable, "-I", str(script), str(process), str(count), *(["--verbose"] * verbose)], stdin=subprocess.PIPE,
+        stdout=sys.__stderr__.fileno(), stderr=sys.__stderr__.fileno(), close_fds=True, start_new_session=True)
+    os.dup2(_stderr_filter.stdin.fileno(), 2)
+    _stderr_filter.stdin.close()  # fd 2 holds the pipe now
 
 
 def peers_alive() -> bool:
@@ -143,8 +152,13 @@ def _reachable(address: str | None) -> bool:
 
 def _not_joined(launch: Launch, address: str | None) -> None:
     """The join timer: one line and exit 2 (JAX's own failure is a fatal log, later)."""
-    n = f"all {launch.num_processes} processes" if launch.num_processes else "every process"
-    if launch.process_id == 0:
+    from jax._src.distributed import global_state  # a detected cluster's address and id are set before the join
+
+    address = address or global_state.coordinator_address
+    process = launch.process_id if launch.process_id is not None else global_state.process_id
+    count = launch.num_processes or getattr(global_state, "num_processes", None)
+    n = f"all {count} processes" if count else "every process"
+    if process == 0:
         line = f"{n} did not join the coordinator at {address} within {launch.join_timeout:.0f} s (this is process 0)"
     elif _reachable(address):
         line = f"the coordinator at {address} answers, but {n} did not join within {launch.join_timeout:.0f} s"
@@ -176,9 +190,16 @@ def finish() -> None:
 
 
 def exit_now(code: int) -> None:
-    """End this process at once with ``code``: JAX's shutdown at exit would wait for every peer."""
+    """End this process at once with ``code`` (JAX's shutdown at exit would wait for every peer),
+    once the stderr filter has written what it was given."""
     sys.stdout.flush()
     sys.stderr.flush()
+    if _stderr_filter is not None:
+        os.close(2)  # the filter's end of file, unless a child process holds the pipe too
+        try:
+            _stderr_filter.wait(timeout=2)
+        except Exception:
+            pass
     os._exit(code)
 
 
@@ -194,7 +215,7 @@ class _Watchdog(threading.Thread):
         super().__init__(name="ssd_jax-watchdog", daemon=True)
         self.client, self.process, self.count, self.timeout, self.address = client, process, count, timeout, address
         self.interval = max(0.2, min(1.0, timeout / 10))
-        self.silence = timeout - 2 * self.interval  # silent this long, found within one more beat: gone within timeout
+        self.silence = timeout - 4 * self.interval  # found within a beat or two more: gone within timeout
         self._stopped = threading.Event()
 
     def stop(self) -> None:

@@ -30,18 +30,34 @@ def gone_line(block: bytes, process: int, count: int) -> str:
 
 
 def watch(source, sink, process: int, count: int, verbose: bool = False) -> None:
-    """Copy ``source``'s lines to ``sink`` until JAX's fatal log, then print its one line instead.
-    The C++ runtime's single-line logs (gRPC, the coordination service) are dropped unless ``verbose``."""
-    for line in iter(source.readline, b""):
-        if FATAL in line:
-            rest = source.read1(1 << 16) if hasattr(source, "read1") else b""
-            sink.write(gone_line(line + rest, process, count).encode() + b"\n")
-            sink.flush()
-            return
-        if verbose or not _RUNTIME_LOG.match(line):
-            sink.write(line)
-            sink.flush()
+    """Copy ``source`` (a binary stream) to ``sink`` until JAX's fatal log, then print its one line
+    instead. The C++ runtime's one-line logs (gRPC, the coordination service) are dropped unless
+    ``verbose``. What has no newline yet but a carriage return (a progress bar) goes on at once."""
+    pending = b""
+    while chunk := (source.read1(1 << 16) if hasattr(source, "read1") else source.read(1 << 16)):
+        pending += chunk
+        *lines, pending = pending.split(b"\n")
+        for line in lines:
+            if FATAL in line:
+                rest = b"\n".join(lines) + b"\n" + pending + (source.read1(1 << 16) if hasattr(source, "read1") else b"")
+                sink.write(gone_line(rest, process, count).encode() + b"\n")
+                sink.flush()
+                return
+            if verbose or not _RUNTIME_LOG.match(line):
+                sink.write(line + b"\n")
+        if b"\r" in pending:  # a progress bar's update: show it now, keep what follows its last \r
+            cut = pending.rindex(b"\r") + 1
+            sink.write(pending[:cut])
+            pending = pending[cut:]
+        sink.flush()
+    if pending:
+        sink.write(pending)
+        sink.flush()
 
 
 if __name__ == "__main__":
+    import signal
+
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):  # a signal to the run's processes is for them
+        signal.signal(sig, signal.SIG_IGN)
     watch(sys.stdin.buffer, sys.stderr.buffer, int(sys.argv[1]), int(sys.argv[2]), "--verbose" in sys.argv[3:])

@@ -12,7 +12,7 @@ import itertools
 import jax
 import numpy as np
 
-BARRIER_TIMEOUT_S = 24 * 3600  # a peer that is gone is found by ssd_jax.runtime.distributed's watchdog, not here
+BARRIER_TIMEOUT_S = 3600  # a peer that is gone is found sooner, by ssd_jax.runtime.distributed's watchdog
 _barriers = itertools.count()  # every process passes the same barriers in the same order
 
 
@@ -23,11 +23,13 @@ def is_primary() -> bool:
 
 def barrier(name: str) -> None:
     """Every process reaches ``name`` before any goes on (a no-op in one process). A barrier of the
-    coordinator's key-value store, not a device collective: it waits as long as process 0 writes."""
+    coordinator's key-value store, not a device collective: it waits as long as process 0 writes.
+    Its id is a count and the name's first word: a path in the name may read differently on each host."""
     if jax.process_count() > 1:
         from jax._src.distributed import global_state
 
-        global_state.client.wait_at_barrier(f"ssd_jax/{next(_barriers)}/{name}", BARRIER_TIMEOUT_S * 1000)
+        label = name.split(" ", 1)[0]
+        global_state.client.wait_at_barrier(f"ssd_jax/barrier/{next(_barriers)}/{label}", BARRIER_TIMEOUT_S * 1000)
 
 
 def _gathered(value) -> np.ndarray:
