@@ -21,13 +21,21 @@ try:
 except _metadata.PackageNotFoundError:  # run from a source tree that pip has not installed
     __version__ = "0+unknown"
 
-from .checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from .configs import ConfigError, SchedulerConfig, SSDConfig, UNetConfig, VAEConfig, config_from_dict, load_config
-from .model import SSDModel
-from .models.unet import UNet2DConditionModel
-from .models.vae import AutoencoderKL
-from .pipeline import InputError, Pipeline, Prediction
+# The public names load on first use (PEP 562), so that ``ssd_jax.serving`` runs an exported
+# forward without importing Flax or the networks.
+_PUBLIC = {
+    "CheckpointError": "checkpoint", "load_checkpoint": "checkpoint", "save_checkpoint": "checkpoint",
+    "ConfigError": "configs", "SchedulerConfig": "configs", "SSDConfig": "configs", "UNetConfig": "configs",
+    "VAEConfig": "configs", "config_from_dict": "configs", "load_config": "configs",
+    "SSDModel": "model", "UNet2DConditionModel": "models.unet", "AutoencoderKL": "models.vae",
+    "InputError": "pipeline", "Pipeline": "pipeline", "Prediction": "pipeline",
+}
+__all__ = ["__version__", *sorted(_PUBLIC)]
 
-__all__ = ["__version__", "AutoencoderKL", "CheckpointError", "ConfigError", "InputError", "Pipeline", "Prediction", "SSDConfig",
-           "SSDModel", "SchedulerConfig", "UNet2DConditionModel", "UNetConfig", "VAEConfig", "config_from_dict",
-           "load_checkpoint", "load_config", "save_checkpoint"]
+
+def __getattr__(name: str):
+    if name in _PUBLIC:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_PUBLIC[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
