@@ -9,8 +9,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # Inside ssd_jax, a module may import only from its own part or from parts of a lower rank.
 RANK = {"runtime": 0, "configs": 1, "sizes": 1, "ops": 1, "depth": 1, "synthetic": 1, "sampling": 2, "models": 2, "variants": 2,
         "params": 3,
-        "checkpoint": 4, "model": 4, "marigold": 5, "methods": 6, "training": 6, "pipeline": 7, "infer": 8, "demo": 8, "export": 8,
-        "serving": 0}
+        "checkpoint": 4, "model": 4, "marigold": 5, "methods": 6, "training": 6, "pipeline": 7,
+        "infer": 8, "demo": 8, "export": 8, "serving": 0}
 
 
 def imports(path: Path) -> set[str]:
