@@ -1,10 +1,12 @@
-"""The user-facing inference API: ``Pipeline.from_checkpoint(path)(image, sparse) -> depth``.
+"""The user-facing inference API: ``Pipeline.from_checkpoint(path)(image, sparse) -> depth``, for
+one sample or a batch of same-size ones.
 
 Host side (numpy) shared by every method: input checks, Marigold's processing resolution (longer
 side to N, bilinear + antialias, edge padding to a multiple of the VAE's downsampling factor, 8
 for SD2's, as diffusers' Marigold pipelines pad), the sparse points moved onto that grid, and the
-choice of the method's compiled forward that fits in memory. What runs on that sample is the
-method's (:mod:`ssd_jax.methods`).
+choice of the method's compiled forward that fits in memory. :meth:`Pipeline.prepare` does that
+per sample (:class:`Prepared`), :meth:`Pipeline.run` stacks prepared samples of one size along B
+for the method's forward; what runs on them is the method's (:mod:`ssd_jax.methods`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import dataclasses
 import functools
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -156,12 +158,55 @@ class Prediction:
     scale_shift_degenerate: bool
 
 
-__all__ = ["DEFAULT_PROCESSING_RESOLUTION", "InputError", "Pipeline", "Prediction", "Sampling", "padded", "prepare_image",
-           "prepare_sparse", "processing_size", "resize_and_pad", "sparse_to_grid"]
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """One sample checked and moved onto its processing grid on the host (:meth:`Pipeline.prepare`),
+    ready to run in a batch of samples of the same :attr:`key` (:meth:`Pipeline.run`)."""
+
+    rgb: np.ndarray  # [H, W, 3] float32 in [-1, 1], at the input size (resized on the device, in the batch)
+    sparse: np.ndarray  # [H, W] metres, 0 where missing
+    valid: np.ndarray  # [H, W] bool
+    grid: np.ndarray  # [Hp, Wp] metres: the points on the processing grid, 0 elsewhere
+    grid_valid: np.ndarray  # [Hp, Wp] bool
+    size: tuple[int, int]  # the processing size (H', W'), before padding
+    padded_size: tuple[int, int]  # (Hp, Wp)
+    label: str | None = None  # names the sample in its warnings ("sample 2", a file name); None: unnamed
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return tuple(self.sparse.shape)
+
+    @property
+    def key(self) -> tuple:
+        """(input size, processing size): samples of one key run as one batch."""
+        return self.hw, self.size
+
+
+def _is_batch(images: Any) -> bool:
+    """A list or tuple of images, or an array ``[B, H, W, C]`` (a path, a PIL image, ``[H, W(, C)]``: one)."""
+    return isinstance(images, (list, tuple)) or (not isinstance(images, (str, Path)) and getattr(images, "ndim", 0) == 4)
+
+
+def _as_list(items: Any, what: str, shape: str) -> list:
+    """A batch's samples: a list or tuple as given, an array ``shape`` (``"[B, H, W, 3]"``) split along B;
+    anything else is ``InputError``."""
+    if isinstance(items, (list, tuple)):
+        return list(items)
+    if isinstance(items, (str, Path)) or getattr(items, "ndim", 0) != shape.count(",") + 1:
+        got = getattr(items, "shape", None)
+        raise InputError(f"a batch's {what} must be a list or an array {shape}, got "
+                         + (f"shape {list(got)}" if got is not None else type(items).__name__))
+    return list(np.asarray(items))
+
+
+__all__ = ["DEFAULT_PROCESSING_RESOLUTION", "InputError", "Pipeline", "Prediction", "Prepared", "Sampling", "padded",
+           "prepare_image", "prepare_sparse", "processing_size", "resize_and_pad", "sparse_to_grid"]
 
 
 class Pipeline:
-    """``Pipeline.from_checkpoint(path)(image, sparse) -> depth [H, W] float32 metres``.
+    """``Pipeline.from_checkpoint(path)(image, sparse) -> depth [H, W] float32 metres``; a batch
+    (``images [B, H, W, 3]`` or a list of same-size images, ``sparse [B, H, W]`` or a list) ->
+    ``[B, H, W]``.
 
     ``method``: a name of :mod:`ssd_jax.methods` (``methods.names()``): ``"ssd"`` (Marigold-SSD),
     ``"e2e-ls"`` (Marigold-E2E + LS on a freshly converted checkpoint), ``"marigold-ls"`` /
@@ -187,8 +232,8 @@ class Pipeline:
         self.last_call_compiled = False  # whether the last call compiled a forward (its time includes that)
 
     def _compiled_for(self, args: tuple, size: tuple[int, int]):
-        """The forward compiled for these shapes: the first of the method's forwards (fastest
-        first) that fits in free memory."""
+        """The forward compiled for these shapes (the batch size included): the first of the
+        method's forwards (fastest first) that fits in free memory."""
         key = (tuple(a.shape for a in args[1:]), size)
         if key not in self._compiled:
             for forward in self.runner.forwards:
@@ -198,10 +243,12 @@ class Pipeline:
                     break
             else:
                 need, free = short
-                raise InputError(f"at processing size {format_size(size)} the forward{self.runner.workload()} needs "
-                                 f"{need / 2**30:.1f} GiB beyond the weights, and {free / 2**30:.1f} GiB are free: "
-                                 f"{self.runner.memory_advice()} (the default resolution is "
-                                 f"{DEFAULT_PROCESSING_RESOLUTION})")
+                batch = args[1].shape[0]
+                what = f" for a batch of {batch}" if batch > 1 else ""
+                raise InputError(f"at processing size {format_size(size)} the forward{what}{self.runner.workload()} "
+                                 f"needs {need / 2**30:.1f} GiB beyond the weights, and {free / 2**30:.1f} GiB are free: "
+                                 f"{self.runner.memory_advice()}{' or the batch size' if batch > 1 else ''} (the default "
+                                 f"resolution is {DEFAULT_PROCESSING_RESOLUTION})")
             self._compiled[key] = compiled
         return self._compiled[key]
 
@@ -222,12 +269,45 @@ class Pipeline:
 
     def __call__(self, image: Any, sparse: Any, processing_resolution: int | None = None,
                  processing_hw: tuple[int, int] | None = None) -> np.ndarray:
+        """One sample -> ``[H, W]`` float32 metres; a batch (``image`` a list or tuple, or an array
+        ``[B, H, W, 3]``) -> ``[B, H, W]``: :meth:`predict_batch`'s depths, stacked."""
+        if _is_batch(image):
+            return np.stack([p.depth for p in self.predict_batch(image, sparse, processing_resolution, processing_hw)])
         return self.predict(image, sparse, processing_resolution, processing_hw).depth
 
     def predict(self, image: Any, sparse: Any, processing_resolution: int | None = None,
                 processing_hw: tuple[int, int] | None = None) -> Prediction:
-        """``processing_hw``: an explicit (H, W) processing size (e.g. DDAD's (480, 768), 768x480) instead of
-        the longer side to ``processing_resolution``."""
+        """One sample. ``processing_hw``: an explicit (H, W) processing size (e.g. DDAD's (480, 768),
+        768x480) instead of the longer side to ``processing_resolution``."""
+        return self.run([self.prepare(image, sparse, processing_resolution, processing_hw)])[0]
+
+    def predict_batch(self, images: Any, sparses: Any, processing_resolution: int | None = None,
+                      processing_hw: tuple[int, int] | None = None) -> list[Prediction]:
+        """A batch of same-size samples in one forward (``ssd``, ``e2e-ls``; the multi-step methods
+        run them one by one). ``images``: ``[B, H, W, 3]`` (uint8, or float in [0, 1]) or a list of
+        what :func:`prepare_image` takes; ``sparses``: ``[B, H, W]`` metres or a list. A bad sample
+        raises ``InputError`` naming its index, as do images of different sizes."""
+        images, sparses = _as_list(images, "images", "[B, H, W, 3]"), _as_list(sparses, "sparse maps", "[B, H, W]")
+        if len(images) != len(sparses):
+            raise InputError(f"a batch of {len(images)} image(s) takes as many sparse maps, got {len(sparses)}")
+        if not images:
+            raise InputError("the batch is empty: no images")
+        prepared: list[Prepared] = []
+        for i, (image, sparse) in enumerate(zip(images, sparses)):
+            try:
+                p = self.prepare(image, sparse, processing_resolution, processing_hw, label=f"sample {i}")
+            except InputError as e:
+                raise InputError(f"sample {i}: {e}") from None
+            if prepared and p.hw != prepared[0].hw:
+                raise InputError(f"a batch takes same-size images: sample {i} is {format_size(p.hw)}, sample 0 is "
+                                 f"{format_size(prepared[0].hw)}")
+            prepared.append(p)
+        return self.run(prepared)
+
+    def prepare(self, image: Any, sparse: Any, processing_resolution: int | None = None,
+                processing_hw: tuple[int, int] | None = None, label: str | None = None) -> Prepared:
+        """One sample's host work before the forward: the checks (``InputError`` for a bad sample),
+        the processing size, the points on its grid. ``label`` names it in :meth:`run`'s warnings."""
         rgb = prepare_image(image)
         h, w = rgb.shape[:2]
         depth, valid = prepare_sparse(sparse, (h, w))
@@ -242,23 +322,48 @@ class Pipeline:
         psize = (padded(size[0], factor), padded(size[1], factor))
         self._check_input_fits(psize, size)
         grid, grid_valid = sparse_to_grid(depth, valid, size, psize)
-        inputs = Inputs(resize_and_pad(jnp.asarray(rgb[None]), size, psize), grid, grid_valid, depth, valid, size, psize)
-        args = (self.params, *self.runner.arguments(inputs))
+        return Prepared(rgb, depth, valid, grid, grid_valid, size, psize, label)
+
+    def run(self, samples: Sequence[Prepared], pad_to: int | None = None) -> list[Prediction]:
+        """Prepared samples of one :attr:`Prepared.key` -> their predictions, in order. A method that
+        batches (``runner.batches``) runs them in one forward, compiled for the batch size; the others
+        one by one. ``pad_to``: run a smaller batch padded to this size with copies of its last
+        sample (their outputs dropped), so that it reuses the forward compiled for a full batch
+        instead of compiling one of its own. ``last_call_compiled`` says whether a forward was compiled."""
+        samples = list(samples)
+        if not samples:
+            return []
+        for i, s in enumerate(samples[1:], 1):
+            if s.key != samples[0].key:
+                raise InputError(f"a batch takes samples of one input and processing size: sample {i} is "
+                                 f"{format_size(s.hw)} processed at {format_size(s.size)}, sample 0 is "
+                                 f"{format_size(samples[0].hw)} at {format_size(samples[0].size)}")
         known = len(self._compiled)
+        try:
+            if not self.runner.batches:
+                return [self._run_batch([s], 1)[0] for s in samples]
+            return self._run_batch(samples + samples[-1:] * max(0, (pad_to or 0) - len(samples)), len(samples))
+        finally:
+            self.last_call_compiled = len(self._compiled) > known
+
+    def _run_batch(self, batch: list[Prepared], real: int) -> list[Prediction]:
+        """One forward over ``batch`` stacked along B -> the predictions of its first ``real`` samples
+        (the rest pad it), each warned about under its label."""
+        first = batch[0]
+        size, psize = first.size, first.padded_size
+        if len(batch) > 1:  # prepare checked one
+            self._check_input_fits(psize, size, len(batch))
+        rgb = resize_and_pad(jnp.asarray(np.stack([s.rgb for s in batch])), size, psize)
+        inputs = Inputs(rgb, np.stack([s.grid for s in batch]), np.stack([s.grid_valid for s in batch]),
+                        np.stack([s.sparse for s in batch]), np.stack([s.valid for s in batch]), size, psize)
+        args = (self.params, *self.runner.arguments(inputs))
         compiled = self._compiled_for(args, size)
-        self.last_call_compiled = len(self._compiled) > known
         out, rel, degenerate = self.runner.finish(compiled(*args), inputs)
-        degenerate = bool(np.asarray(degenerate)[0])
-        if degenerate:
-            log.warning("the prediction is constant over the sparse points: depth set to their mean")
-        depth_out = np.asarray(out[0], np.float32)
-        negative = int((depth_out < 0).sum())
-        if negative:
-            log.warning("the scale and shift fitted to %d sparse point(s) give negative depth at %d pixel(s) (%.1f%%, "
-                        "down to %.2f m): the fit extrapolates beyond the points' range; more or better-spread points "
-                        "are needed for a metric map there", int(valid.sum()), negative,
-                        100 * negative / depth_out.size, float(depth_out.min()))
-        return Prediction(depth_out, np.asarray(rel[0], np.float32), degenerate)
+        out, rel, degenerate = np.asarray(out, np.float32), np.asarray(rel, np.float32), np.asarray(degenerate)
+        predictions = [Prediction(out[i], rel[i], bool(degenerate[i])) for i in range(real)]
+        for prediction, sample in zip(predictions, batch):
+            _warn(prediction, sample)
+        return predictions
 
     def initial_noise(self, padded_size: tuple[int, int]) -> jax.Array:
         """A multi-step method's members' x_T ``[1, E, h, w, C]`` for a padded processing size."""
@@ -266,14 +371,30 @@ class Pipeline:
             raise ValueError(f"{self.method} samples no noise: its single step starts from x_T = 0")
         return self.runner.initial_noise(padded_size)
 
-    def _check_input_fits(self, psize: tuple[int, int], size: tuple[int, int]) -> None:
-        """Refuse a processing size before anything of its size is allocated: its first VAE
-        activation alone (``[H, W, C0]`` float32, with the input) exceeding free memory is a lower
-        bound of what the forward needs. The compiled forward's own check follows."""
+    def _check_input_fits(self, psize: tuple[int, int], size: tuple[int, int], batch: int = 1) -> None:
+        """Refuse a processing size (and batch size) before anything of its size is allocated: its
+        first VAE activation alone (``[B, H, W, C0]`` float32, with the input) exceeding free memory
+        is a lower bound of what the forward needs. The compiled forward's own check follows."""
         first = self.model.config.vae.block_out_channels[0]
-        need = psize[0] * psize[1] * (first + 3) * 4
+        need = batch * psize[0] * psize[1] * (first + 3) * 4
         free = memory.free_bytes(jax.devices()[0])
         if free is not None and need > free:
-            raise InputError(f"at processing size {format_size(size)} the forward needs more than {need / 2**30:.1f} GiB "
-                             f"(its first activation alone), and {free / 2**30:.1f} GiB are free: lower the processing "
-                             f"resolution (the default is {DEFAULT_PROCESSING_RESOLUTION})")
+            what, advice = (f" for a batch of {batch}", "lower the batch size or the processing resolution") if batch > 1 \
+                else ("", "lower the processing resolution")
+            raise InputError(f"at processing size {format_size(size)} the forward{what} needs more than "
+                             f"{need / 2**30:.1f} GiB (its first activation alone), and {free / 2**30:.1f} GiB are free: "
+                             f"{advice} (the default is {DEFAULT_PROCESSING_RESOLUTION})")
+
+
+def _warn(prediction: Prediction, sample: Prepared) -> None:
+    """A sample's warnings about its fit, prefixed by its label where it has one."""
+    name = f"{sample.label}: " if sample.label else ""
+    if prediction.scale_shift_degenerate:
+        log.warning("%sthe prediction is constant over the sparse points: depth set to their mean", name)
+    depth = prediction.depth
+    negative = int((depth < 0).sum())
+    if negative:
+        log.warning("%sthe scale and shift fitted to %d sparse point(s) give negative depth at %d pixel(s) (%.1f%%, "
+                    "down to %.2f m): the fit extrapolates beyond the points' range; more or better-spread points "
+                    "are needed for a metric map there", name, int(sample.valid.sum()), negative,
+                    100 * negative / depth.size, float(depth.min()))

@@ -80,6 +80,99 @@ def test_every_registered_method_runs_from_a_checkpoint_made_without_torch(ckpt)
         assert np.abs(preds[a] - preds[b]).max() > 1e-3, (a, b)  # each runs its own computation
 
 
+def _batch_error(batch, singles) -> float:
+    """The largest over the samples of max |batch - single| / max |single| of the depth and of the
+    relative map (in [-1, 1]); inf where a degenerate flag differs."""
+    if [p.scale_shift_degenerate for p in batch] != [p.scale_shift_degenerate for p in singles]:
+        return float("inf")
+    return max(float(np.abs(getattr(b, k) - getattr(s, k)).max() / np.abs(getattr(s, k)).max())
+               for b, s in zip(batch, singles) for k in ("depth", "relative"))
+
+
+def test_a_batch_equals_its_samples_one_by_one(ckpt):
+    """Three different samples of one size in one call, as an array and as a list, give what three
+    single calls give: within float32 rounding for the methods whose forward takes the batch (XLA's
+    CPU kernels accumulate in a batch-dependent order: up to 4e-6 of the relative map here, 5e-7 of
+    the depth), exactly for a multi-step one, which the Pipeline runs one sample at a time."""
+    samples = [sample(seed=i) for i in range(3)]
+    images, sparse = np.stack([s[0] for s in samples]), np.stack([s[1] for s in samples])
+    for name in ("ssd", "e2e-ls", "marigold-ls"):
+        sampling = Sampling(2, 2, 3) if methods.get(name).multistep else None
+        pipe = Pipeline.from_checkpoint(ckpt, processing_resolution=16, method=name, sampling=sampling)
+        singles = [pipe.predict(*s) for s in samples]
+        depth = pipe(images, sparse)
+        assert depth.shape == (3, 20, 28) and depth.dtype == np.float32, name
+        listed = pipe.predict_batch(list(images), list(sparse))
+        as_float = pipe.predict_batch(images.astype(np.float32) / 255, sparse)  # float images in [0, 1]
+        for batch in (listed, as_float):
+            assert _batch_error(batch, singles) <= 1e-5, name
+        assert float(np.abs(depth - np.stack([p.depth for p in listed])).max()) == 0.0, name
+        one = pipe(images[:1], sparse[:1])
+        assert one.shape == (1, 20, 28) and float(np.abs(one[0] - singles[0].depth).max()) == 0.0, name
+        batch_sizes = sorted({shapes[0][0] for shapes, _ in pipe._compiled})  # the rgb argument's B, per forward
+        assert batch_sizes == ([1, 3] if pipe.runner.batches else [1]), name
+        if name == "marigold-ls":
+            assert _batch_error(listed, singles) == 0.0
+    assert [n for n in methods.names() if methods.get(n).batches] == ["ssd", "e2e-ls"]
+    # An early-fusion variant whose condition is completed on the host, sample by sample.
+    params, config = variants.from_late_fusion(*tiny_model(), "frozen_vae_interpolated")
+    pipe = Pipeline(params, config, processing_resolution=16)
+    assert _batch_error(pipe.predict_batch(images, sparse), [pipe.predict(*s) for s in samples]) <= 1e-5
+
+
+def test_a_short_batch_padded_to_a_compiled_size_reuses_its_forward(ckpt):
+    pipe = Pipeline.from_checkpoint(ckpt, processing_resolution=16)
+    prepared = [pipe.prepare(*sample(seed=i)) for i in range(3)]
+    pipe.run(prepared)
+    assert pipe.last_call_compiled
+    padded = pipe.run(prepared[:2], pad_to=3)
+    assert not pipe.last_call_compiled and len(padded) == 2  # the batch of 3's forward; the copy's output dropped
+    alone = pipe.run(prepared[:2])
+    assert pipe.last_call_compiled and _batch_error(padded, alone) <= 1e-5
+
+
+def test_a_batch_names_its_bad_sample(ckpt, caplog, monkeypatch):
+    import logging
+
+    from ssd_jax.runtime import memory
+
+    pipe = Pipeline.from_checkpoint(ckpt, processing_resolution=16)
+    (a, sa), (b, sb), (c, sc) = (sample(seed=i) for i in range(3))
+    small, s_small = sample(h=20, w=24, seed=3)
+    with pytest.raises(InputError, match="a batch takes same-size images: sample 2 is 24x20, sample 0 is 28x20"):
+        pipe([a, b, small, c], [sa, sb, s_small, sc])
+    with pytest.raises(InputError, match="sample 1: sparse depth has 0 valid point"):
+        pipe(np.stack([a, b]), np.stack([sa, np.zeros_like(sb)]))
+    with pytest.raises(InputError, match="sample 1: sparse depth is 24x20 but the image is 28x20"):
+        pipe((a, b), (sa, s_small))
+    with pytest.raises(InputError, match="a batch of 2 image.s. takes as many sparse maps, got 1"):
+        pipe([a, b], [sa])
+    with pytest.raises(InputError, match=r"a batch's sparse maps must be a list or an array \[B, H, W\], got shape \[20, 28\]"):
+        pipe([a, b], sa)
+    with pytest.raises(InputError, match="the batch is empty"):
+        pipe([], [])
+    with pytest.raises(InputError, match="a batch takes samples of one input and processing size: sample 1 is 24x20"):
+        pipe.run([pipe.prepare(a, sa), pipe.prepare(small, s_small)])
+    # A fit that extrapolates below zero: warned about, naming the sample of the batch.
+    two = np.zeros_like(sb)
+    two[2, 3], two[15, 20] = 0.5, 9.0
+    with caplog.at_level(logging.WARNING):
+        pipe([a, b], [sa, two])
+    assert "sample 1: the scale and shift fitted to 2 sparse point(s) give negative depth" in caplog.text
+    assert "sample 0:" not in caplog.text
+    # A batch whose forward does not fit: the advice includes the batch size.
+    per_sample = 16 * 16 * (8 + 3) * 4  # the first activation of one 16x16 sample, float32
+    monkeypatch.setattr(memory, "free_bytes", lambda device: 2 * per_sample)
+    with pytest.raises(InputError, match="the forward for a batch of 3 needs more than .* lower the batch size or the "
+                                         "processing resolution"):
+        pipe([a, b, c], [sa, sb, sc])
+    monkeypatch.undo()
+    monkeypatch.setattr(memory, "shortfall", lambda compiled, device: (2**31, 2**30))  # when it compiles
+    with pytest.raises(InputError, match=r"the forward for a batch of 3 needs 2.0 GiB beyond the weights, and 1.0 GiB are "
+                                         "free: lower the processing resolution or the batch size"):
+        pipe([a, b, c], [sa, sb, sc])
+
+
 def test_the_registries_list_each_method_and_variant_once():
     assert methods.names() == ("ssd", "e2e-ls", "marigold-ls", "marigold-optim", "marigold-dc")
     assert [n for n in methods.names() if methods.get(n).differentiates] == ["marigold-dc"]
@@ -115,7 +208,7 @@ class ZeroCondition(methods.Method):
         return [jax.jit(forward, static_argnames=("crop",))]
 
     def arguments(self, inputs):
-        return inputs.rgb, jnp.asarray(inputs.sparse[None]), jnp.asarray(inputs.valid[None])
+        return inputs.rgb, jnp.asarray(inputs.sparse), jnp.asarray(inputs.valid)
 
 
 def test_a_new_method_is_one_class_and_its_registration(ckpt):

@@ -1,10 +1,11 @@
 """The interface of an inference method, the settings of the multi-step ones and the registry.
 
-A method turns one prepared sample (:class:`Inputs`: the image on the processing grid, the sparse
-points on that grid and at the input size) into metric depth. It owns its jitted forward(s), the
+A method turns a batch of prepared samples of one size (:class:`Inputs`: the images on the
+processing grid, the sparse points on that grid and at the input size) into metric depth. It owns its jitted forward(s), the
 arguments it takes from the sample, the host work after them, and what it needs of a checkpoint.
 ``ssd_jax.pipeline.Pipeline`` does the shared preparation (resize, pad, points to the grid), picks
-the forward that fits in memory and delegates the rest.
+the forward that fits in memory and delegates the rest; a method that does not batch
+(``batches = False``) gets one sample at a time, B = 1.
 """
 
 from __future__ import annotations
@@ -56,22 +57,26 @@ class Sampling:
 
 @dataclasses.dataclass(frozen=True)
 class Inputs:
-    """One sample as the Pipeline prepares it for a method."""
+    """A batch of B samples of one input and processing size as the Pipeline prepares it for a method."""
 
-    rgb: jax.Array  # [1, Hp, Wp, 3] in [-1, 1]: the processing grid, padded to the VAE's factor
-    grid: np.ndarray  # [Hp, Wp] metres: the points moved onto the processing grid, 0 elsewhere
-    grid_valid: np.ndarray  # [Hp, Wp] bool
-    sparse: np.ndarray  # [H, W] metres, 0 where missing: the points at the input size (the fit is there)
-    valid: np.ndarray  # [H, W] bool
+    rgb: jax.Array  # [B, Hp, Wp, 3] in [-1, 1]: the processing grid, padded to the VAE's factor
+    grid: np.ndarray  # [B, Hp, Wp] metres: the points moved onto the processing grid, 0 elsewhere
+    grid_valid: np.ndarray  # [B, Hp, Wp] bool
+    sparse: np.ndarray  # [B, H, W] metres, 0 where missing: the points at the input size (the fit is there)
+    valid: np.ndarray  # [B, H, W] bool
     size: tuple[int, int]  # the processing size (H', W'), before padding
     padded_size: tuple[int, int]  # (Hp, Wp)
 
     @property
     def hw(self) -> tuple[int, int]:
-        return self.sparse.shape
+        return tuple(self.sparse.shape[1:])
+
+    @property
+    def batch(self) -> int:
+        return self.sparse.shape[0]
 
 
-Output = tuple[Any, Any, Any]  # depth [1, H, W] metres, relative [1, H, W] in [-1, 1], degenerate [1] bool
+Output = tuple[Any, Any, Any]  # depth [B, H, W] metres, relative [B, H, W] in [-1, 1], degenerate [B] bool
 
 
 class Method:
@@ -83,6 +88,7 @@ class Method:
     summary: ClassVar[str]  # one line for --help and the docs
     differentiates: ClassVar[bool] = False  # back-propagates at inference (CPU processes keep XLA's flags)
     multistep: ClassVar[bool] = False  # takes Sampling settings
+    batches: ClassVar[bool] = False  # runs a batch of B samples in one forward; False: the Pipeline gives it B = 1
     plain_decoder_from: ClassVar[str | None] = None  # runs D itself: needs a fresh conversion of this model
 
     def __init__(self, model: Any, sampling: Sampling | None = None):
@@ -122,7 +128,7 @@ class Method:
         raise NotImplementedError
 
     def arguments(self, inputs: Inputs) -> tuple:
-        """The forward's arguments after ``params``, from the prepared sample."""
+        """The forward's arguments after ``params``, from the prepared batch."""
         raise NotImplementedError
 
     def finish(self, outputs: Any, inputs: Inputs) -> Output:

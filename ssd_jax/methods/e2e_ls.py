@@ -17,6 +17,7 @@ class E2ELS(Method):
     title = "Marigold-E2E + LS"
     summary = "Marigold-E2E + LS: one step, the plain VAE decoder without the condition, least squares"
     plain_decoder_from = "Marigold-E2E"
+    batches = True
 
     def build(self):
         model = self.model
@@ -27,4 +28,4 @@ class E2ELS(Method):
         return [jax.jit(forward, static_argnames=("crop",))]
 
     def arguments(self, inputs):
-        return inputs.rgb, jnp.asarray(inputs.sparse[None]), jnp.asarray(inputs.valid[None])
+        return inputs.rgb, jnp.asarray(inputs.sparse), jnp.asarray(inputs.valid)

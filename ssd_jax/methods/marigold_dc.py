@@ -40,8 +40,7 @@ class MarigoldDC(MultiStep):
             for remat in (False, True)]
 
     def arguments(self, inputs):
-        return (inputs.rgb, self.initial_noise(inputs.padded_size), jnp.asarray(inputs.sparse[None]),
-                jnp.asarray(inputs.valid[None]))
+        return inputs.rgb, self.initial_noise(inputs.padded_size), jnp.asarray(inputs.sparse), jnp.asarray(inputs.valid)
 
     def finish(self, outputs, inputs):
         depth, rel, degenerate = outputs

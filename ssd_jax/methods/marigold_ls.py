@@ -49,14 +49,13 @@ class MarigoldLS(MultiStep):
         noise = self.initial_noise(inputs.padded_size)
         if self.aligns_members:
             return inputs.rgb, noise
-        return inputs.rgb, noise, jnp.asarray(inputs.sparse[None]), jnp.asarray(inputs.valid[None])
+        return inputs.rgb, noise, jnp.asarray(inputs.sparse), jnp.asarray(inputs.valid)
 
     def finish(self, outputs, inputs):
         if not self.aligns_members:
             depth, rel, degenerate = outputs
             return depth, marigold.to_input_size(rel[:, 0], inputs.hw), degenerate  # the first member's relative depth
-        members = np.asarray(outputs, np.float32)[0]  # [E, H', W'] in [-1, 1]
+        members = np.asarray(outputs, np.float32)[0]  # [E, H', W'] in [-1, 1] of the batch's one sample
         unit = ensemble_marigold((members + 1.0) / 2.0)
-        depth, degenerate = self._fit(jnp.asarray(unit[None]), jnp.asarray(inputs.sparse[None]),
-                                      jnp.asarray(inputs.valid[None]))
+        depth, degenerate = self._fit(jnp.asarray(unit[None]), jnp.asarray(inputs.sparse), jnp.asarray(inputs.valid))
         return depth, marigold.to_input_size(unit[None] * 2.0 - 1.0, inputs.hw), degenerate

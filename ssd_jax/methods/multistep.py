@@ -18,7 +18,9 @@ log = logging.getLogger(__name__)
 
 
 class MultiStep(Method):
-    """A Marigold method: DDIM from the members' x_T, decoded by the plain D (``plain_decoder_from``)."""
+    """A Marigold method: DDIM from the members' x_T, decoded by the plain D (``plain_decoder_from``).
+    Its host work (the members' noise, Marigold's ensembling) is per sample, so the Pipeline gives it
+    one sample at a time (``batches`` False: ``Inputs`` of B = 1)."""
 
     multistep = True
     plain_decoder_from = "Marigold"

@@ -15,6 +15,7 @@ class SSD(Method):
     name = "ssd"
     title = "Marigold-SSD"
     summary = "Marigold-SSD: one step, the sparse condition through the model's variant, least squares"
+    batches = True
 
     @classmethod
     def config_problem(cls, config):
@@ -29,8 +30,8 @@ class SSD(Method):
         return [jax.jit(forward, static_argnames=("crop",))]
 
     def arguments(self, inputs):
-        args = (inputs.rgb, jnp.asarray(inputs.grid[None]), jnp.asarray(inputs.grid_valid[None]),
-                jnp.asarray(inputs.sparse[None]), jnp.asarray(inputs.valid[None]))
+        args = (inputs.rgb, jnp.asarray(inputs.grid), jnp.asarray(inputs.grid_valid), jnp.asarray(inputs.sparse),
+                jnp.asarray(inputs.valid))
         if self.model.variant.pre_completes:  # C completed on the host by the barycentric interpolation
-            args += (jnp.asarray(interpolate_batch(inputs.grid[None], inputs.grid_valid[None], inputs.size)),)
+            args += (jnp.asarray(interpolate_batch(inputs.grid, inputs.grid_valid, inputs.size)),)
         return args
