@@ -6,12 +6,14 @@
         [--method ssd|e2e-ls|marigold-ls|marigold-optim|marigold-dc [--steps N] [--ensemble E] [--seed S]
          [--ensembling marigold|points]]
 
-Folder mode: ``--image DIR --sparse DIR --out DIR [--vis DIR]`` pairs ``DIR/name.png`` (or
-.jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and ``VIS/name.png``); a sample
-that fails is named and the rest go on (exit 1). An output that is an input is refused; an
-existing one needs ``--force`` (or, folder mode, ``--skip-existing`` to continue a run: a sample's
-missing outputs are written, an existing one is never replaced). Outputs
-are written whole or not at all (a temporary file, renamed).
+Folder mode: ``--image DIR --sparse DIR --out DIR [--vis DIR] [--batch-size N]`` pairs
+``DIR/name.png`` (or .jpg) with ``SPARSE_DIR/name.npy`` and writes ``OUT/name.npy`` (and
+``VIS/name.png``); a sample that fails is named and the rest go on (exit 1). ``--batch-size N``
+runs up to N images of one size in one forward (``ssd``, ``e2e-ls``; the ``marigold-*`` methods run
+one at a time), the images grouped by size; each line's time is then its batch's over its size.
+An output that is an input is refused; an existing one needs ``--force`` (or, folder mode,
+``--skip-existing`` to continue a run: a sample's missing outputs are written, an existing one is
+never replaced). Outputs are written whole or not at all (a temporary file, renamed).
 SPARSE is ``[H, W]`` float metres, 0 where missing; the output is float32 ``[H, W]`` metres at
 the image's resolution. ``--gt`` (a file, or a folder of ``name.npy``, same format): also print
 MAE and RMSE against it (metres, over GT > 0).
@@ -198,6 +200,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "their median; marigold-dc's own)")
     p.add_argument("--seed", type=int, default=2024,
                    help="marigold-*: the seed of the members' initial noise (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=1, metavar="N",
+                   help="folder mode: run up to N images of one size in one forward (ssd, e2e-ls; the marigold-* "
+                        "methods run one at a time); the images are grouped by size, and each line's time is its "
+                        "batch's over its size (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace existing outputs (never an input)")
     p.add_argument("--skip-existing", action="store_true",
                    help="folder mode: leave out the samples whose outputs exist (to continue a run)")
@@ -216,6 +222,8 @@ def main(argv=None, *, restart_for_cpu: bool = False) -> int:
     try:
         if args.processing_resolution is not None and args.processing_resolution < 0:
             raise UsageError(f"--processing-resolution must be >= 0 (0 = native), got {args.processing_resolution}")
+        if args.batch_size < 1:
+            raise UsageError(f"--batch-size must be >= 1, got {args.batch_size}")
         from .pipeline import Sampling
 
         try:
@@ -254,11 +262,104 @@ def main(argv=None, *, restart_for_cpu: bool = False) -> int:
         return 2
 
 
+def _image_size(path: Path) -> tuple[int, int] | None:
+    """``(H, W)`` of an image upright (its EXIF orientation applied), from its header alone; None
+    where it cannot be read (preparing the sample names why)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            return (w, h) if im.getexif().get(0x0112) in (5, 6, 7, 8) else (h, w)  # turned a quarter
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
+        return None
+
+
+def _chunks(pipe, todo: list, size: int, failed: list[str]):
+    """``(chunk, pad_to)`` to run: up to ``size`` prepared samples of one size each, as
+    ``(sample, prepared, seconds to prepare)``. With ``size`` > 1 the samples are grouped by image
+    size (in the order each size first appears) and prepared as their batch fills, so that only
+    a batch is held; a size's last, smaller batch is padded to ``size`` when a full one ran (it
+    reuses that forward rather than compiling its own). A sample that fails preparation is named
+    in ``failed`` and the rest go on."""
+    from .pipeline import InputError
+
+    groups: dict = {}
+    for sample in todo:
+        groups.setdefault(_image_size(sample[0]) if size > 1 else None, []).append(sample)
+    full = set()
+    for group in groups.values():
+        waiting: dict = {}
+        for sample in group:
+            t0 = time.perf_counter()
+            try:
+                prepared = pipe.prepare(sample[0], sample[1], label=sample[0].name if size > 1 else None)
+            except InputError as e:
+                print(f"error: {sample[0]}: {e}", file=sys.stderr)
+                failed.append(sample[0].name)
+                continue
+            batch = waiting.setdefault(prepared.key, [])
+            batch.append((sample, prepared, time.perf_counter() - t0))
+            if len(batch) == size:
+                full.add(prepared.key)
+                yield waiting.pop(prepared.key), None
+        for key, batch in waiting.items():
+            yield batch, size if key in full else None
+
+
+def _save_sample(args, sample, depth: np.ndarray, timing: str, failed: list[str], scores: list) -> bool:
+    """Write one sample's outputs and print its line; False (its name in ``failed``) where it is not
+    written: a non-finite prediction, an output another program wrote meanwhile, a failed write."""
+    from .depth.visualize import save_depth_png
+    from .pipeline import InputError
+
+    image, sparse, out, vis = sample
+    if not np.all(np.isfinite(depth)):
+        print(f"error: {image}: the prediction has {int((~np.isfinite(depth)).sum())} non-finite pixel(s); "
+              "nothing written", file=sys.stderr)
+        failed.append(image.name)
+        return False
+    points = _points(sparse) if args.vis_points and vis is not None else None
+
+    def picture(path, depth):
+        save_depth_png(path, depth, value_range=args.vis_range, points=points)
+
+    writes = [(o, w) for o, w in ((out, _write_npy), (vis, picture)) if o is not None]
+    existing = [o for o, _ in writes if o.exists()]
+    if existing and args.skip_existing and not args.force:  # a sample left half-done: only what is missing
+        writes = [(o, w) for o, w in writes if o not in existing]
+    elif existing and not args.force:  # written by another program while this one ran: not replaced
+        print(f"error: {image}: {existing[0]} appeared while this run went on; it is not replaced (--force "
+              "replaces it)", file=sys.stderr)
+        failed.append(image.name)
+        return False
+    try:
+        for o, write in writes:
+            _save_atomic(o, lambda f, write=write: write(f, depth))
+    except OSError as e:
+        print(f"error: {image}: could not write {o} ({e.strerror or e})", file=sys.stderr)
+        failed.append(image.name)
+        return False
+    against = ""
+    gt = _gt_for(args.gt, image, args.image.is_dir())
+    try:  # after the writes: a bad GT file costs the score, not the depth
+        score = _score(gt, depth) if gt is not None else None
+    except InputError as e:
+        print(f"error: {image}: {e} (its depth was written, not scored)", file=sys.stderr)
+        failed.append(image.name)
+        score = None
+    if score is not None:
+        scores.append(score[:2])
+        against = f"; against GT ({score[2]:.2f}..{score[3]:.2f} m): MAE {score[0]:.3f} m, RMSE {score[1]:.3f} m"
+    print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "
+          f"-> {out} ({timing}){against}")
+    return True
+
+
 def _run(args, pairs, inputs, sampling) -> int:
     """The samples of ``pairs`` still to do, under the outputs' locks."""
     from .checkpoint import CheckpointError
     from .configs import ConfigError
-    from .depth.visualize import save_depth_png
     from .pipeline import InputError, Pipeline
 
     try:
@@ -293,59 +394,27 @@ def _run(args, pairs, inputs, sampling) -> int:
     written = 0
     scores: list[tuple[float, float]] = []
     folder_mode = args.image.is_dir()
+    size = args.batch_size if pipe.runner.batches else 1
     if folder_mode:
+        batched = f", in batches of up to {size} of one size" if size > 1 else ""
         print(f"{pipe.method} at processing resolution {pipe.processing_resolution or 'native'}: "
-              f"{len(todo)} sample(s) to {args.out}")
-    for image, sparse, out, vis in todo:
+              f"{len(todo)} sample(s) to {args.out}{batched}")
+        if size < args.batch_size:
+            print(f"{pipe.method} runs one sample at a time: --batch-size {args.batch_size} is not used")
+    for chunk, pad_to in _chunks(pipe, todo, size, failed):
         t0 = time.perf_counter()
         try:
-            depth = pipe(image, sparse)
-        except InputError as e:
-            print(f"error: {image}: {e}", file=sys.stderr)
-            failed.append(image.name)
+            predictions = pipe.run([prepared for _, prepared, _ in chunk], pad_to=pad_to)
+        except InputError as e:  # e.g. the batch's forward does not fit in memory
+            for (image, *_), _, _ in chunk:
+                print(f"error: {image}: {e}", file=sys.stderr)
+                failed.append(image.name)
             continue
-        seconds, compiled = time.perf_counter() - t0, pipe.last_call_compiled
-        if not np.all(np.isfinite(depth)):
-            print(f"error: {image}: the prediction has {int((~np.isfinite(depth)).sum())} non-finite pixel(s); "
-                  "nothing written", file=sys.stderr)
-            failed.append(image.name)
-            continue
-        points = _points(sparse) if args.vis_points and vis is not None else None
-
-        def picture(path, depth, points=points):
-            save_depth_png(path, depth, value_range=args.vis_range, points=points)
-
-        writes = [(o, w) for o, w in ((out, _write_npy), (vis, picture)) if o is not None]
-        existing = [o for o, _ in writes if o.exists()]
-        if existing and args.skip_existing and not args.force:  # a sample left half-done: only what is missing
-            writes = [(o, w) for o, w in writes if o not in existing]
-        elif existing and not args.force:  # written by another program while this one ran: not replaced
-            print(f"error: {image}: {existing[0]} appeared while this run went on; it is not replaced (--force "
-                  "replaces it)", file=sys.stderr)
-            failed.append(image.name)
-            continue
-        try:
-            for o, write in writes:
-                _save_atomic(o, lambda f, write=write: write(f, depth))
-        except OSError as e:
-            print(f"error: {image}: could not write {o} ({e.strerror or e})", file=sys.stderr)
-            failed.append(image.name)
-            continue
-        written += 1
-        timing = f"{seconds:.2f} s, including compilation" if compiled else f"{seconds:.2f} s"
-        against = ""
-        gt = _gt_for(args.gt, image, folder_mode)
-        try:  # after the writes: a bad GT file costs the score, not the depth
-            score = _score(gt, depth) if gt is not None else None
-        except InputError as e:
-            print(f"error: {image}: {e} (its depth was written, not scored)", file=sys.stderr)
-            failed.append(image.name)
-            score = None
-        if score is not None:
-            scores.append(score[:2])
-            against = f"; against GT ({score[2]:.2f}..{score[3]:.2f} m): MAE {score[0]:.3f} m, RMSE {score[1]:.3f} m"
-        print(f"{image.name}: {depth.shape[1]}x{depth.shape[0]} depth {depth.min():.3f}..{depth.max():.3f} m "
-              f"-> {out} ({timing}){against}")
+        seconds = (time.perf_counter() - t0 + sum(t for *_, t in chunk)) / len(chunk)  # with each one's reading
+        timing = f"{seconds:.2f} s" + (f" per sample, batch of {len(chunk)}" if len(chunk) > 1 else "") + \
+            (", including compilation" if pipe.last_call_compiled else "")
+        for (sample, _, _), prediction in zip(chunk, predictions):
+            written += _save_sample(args, sample, prediction.depth, timing, failed, scores)
     if failed:
         shown = ", ".join(failed[:10]) + (f", and {len(failed) - 10} more" if len(failed) > 10 else "")
         print(f"{len(failed)} of {len(todo)} sample(s) failed: {shown} (the reasons are above)", file=sys.stderr)

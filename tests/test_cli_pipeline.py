@@ -1,7 +1,9 @@
 """`python -m convert` then `python -m ssd_jax.infer` end to end, the reverse export, and errors."""
 
+import dataclasses
 import json
 import logging
+import re
 import subprocess
 import sys
 
@@ -289,8 +291,12 @@ def test_a_negative_resolution_and_a_non_finite_prediction_are_errors(setup, pip
     assert infer_main([*base, "--processing-resolution", "-32"]) == 2
     assert "--processing-resolution must be >= 0 (0 = native), got -32" in capsys.readouterr().err
     # A NaN in the prediction (e.g. a diverged fine-tune): named, nothing written, exit 1.
-    real = Pipeline.__call__
-    monkeypatch.setattr(Pipeline, "__call__", lambda self, *a, **k: np.where(np.eye(30, 45) > 0, np.nan, real(self, *a, **k)))
+    real = Pipeline.run
+
+    def with_nan(self, *a, **k):
+        return [dataclasses.replace(p, depth=np.where(np.eye(30, 45) > 0, np.nan, p.depth)) for p in real(self, *a, **k)]
+
+    monkeypatch.setattr(Pipeline, "run", with_nan)
     assert infer_main([*base, "--processing-resolution", "32"]) == 1
     err = capsys.readouterr().err
     assert "a.png: the prediction has 30 non-finite pixel(s); nothing written" in err and not (tmp_path / "a.npy").exists()
@@ -566,6 +572,58 @@ def test_a_damaged_checkpoint_is_named_wherever_it_is_loaded(setup, tmp_path, ca
                            "--out", str(tmp_path / "o.npy")]) == 2
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err
+
+
+def test_infer_folder_mode_in_batches_gives_what_one_by_one_gives(setup, tmp_path, capsys, monkeypatch):
+    """--batch-size 2 in a real process on a folder of two image sizes and a bad sample: each size in
+    batches of 2 (a size's last, single image padded to reuse its forward), the bad sample named,
+    the rest written; the depths are --batch-size 1's within float rounding."""
+    d = setup
+    imgs, sparse, gt = tmp_path / "imgs", tmp_path / "sparse", tmp_path / "gt"
+    for folder in (imgs, sparse, gt):
+        folder.mkdir()
+    rng = np.random.default_rng(7)
+    sizes = {"a1": (30, 45), "b1": (37, 29), "a2": (30, 45), "a3": (30, 45), "b2": (37, 29), "a4": (30, 45)}
+    for name, (h, w) in sizes.items():
+        Image.fromarray(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)).save(imgs / f"{name}.png")
+        np.save(sparse / f"{name}.npy", _sparse(h, w, seed=int(rng.integers(1000))))
+        np.save(gt / f"{name}.npy", rng.uniform(1, 8, (h, w)).astype(np.float32))
+    one = np.zeros((30, 45), np.float32)
+    one[3, 4] = 2.0
+    np.save(sparse / "a3.npy", one)  # one point: no fit
+    args = ["--checkpoint", str(d / "ckpt"), "--image", str(imgs), "--sparse", str(sparse), "--gt", str(gt),
+            "--processing-resolution", "32"]
+    r = subprocess.run([sys.executable, "-m", "ssd_jax.infer", *args, "--out", str(tmp_path / "two"), "--batch-size", "2"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 1, r.stderr[-2000:]
+    assert f"error: {imgs / 'a3.png'}: sparse depth has 1 valid point(s)" in r.stderr
+    assert "1 of 6 sample(s) failed: a3.png" in r.stderr
+    lines = {line.split(":")[0]: line for line in r.stdout.splitlines() if line.split(":")[0].endswith(".png")}
+    assert sorted(lines) == ["a1.png", "a2.png", "a4.png", "b1.png", "b2.png"]
+    for name in ("a1", "a2", "b1", "b2"):  # the first batch of each size compiles its forward
+        assert "s per sample, batch of 2, including compilation)" in lines[f"{name}.png"], lines[name + ".png"]
+    assert re.search(r"-> \S+ \(\d+\.\d\d s\); against GT", lines["a4.png"])  # padded to 2: a1 and a2's forward
+    assert "in batches of up to 2 of one size" in r.stdout
+    assert r.stdout.splitlines()[-1].startswith(f"5 of 6 sample(s) written to {tmp_path / 'two'}; mean over them")
+    assert infer_main([*args, "--out", str(tmp_path / "one")]) == 1
+    for name in lines:  # 1.6e-6: XLA's kernels round in a batch-dependent order (and this process's flags differ: 1.8e-6)
+        a, b = np.load(tmp_path / "two" / name.replace(".png", ".npy")), np.load(tmp_path / "one" / name.replace(".png", ".npy"))
+        assert float(np.abs(a - b).max() / np.abs(b).max()) <= 1e-5, name
+    assert not (tmp_path / "two" / "a3.npy").exists()
+    capsys.readouterr()
+    assert infer_main([*args, "--out", str(tmp_path / "zero"), "--batch-size", "0"]) == 2
+    assert capsys.readouterr().err == "error: --batch-size must be >= 1, got 0\n" and not (tmp_path / "zero").exists()
+    # A non-finite prediction (here: the first of each batch's) costs its sample, not its batch's others.
+    real = Pipeline.run
+
+    def first_nan(self, samples, pad_to=None):
+        out = real(self, samples, pad_to)
+        return [dataclasses.replace(out[0], depth=np.full_like(out[0].depth, np.nan)), *out[1:]]
+
+    monkeypatch.setattr(Pipeline, "run", first_nan)
+    assert infer_main([*args, "--out", str(tmp_path / "nan"), "--batch-size", "2"]) == 1
+    assert sorted(p.name for p in (tmp_path / "nan").iterdir()) == ["a2.npy", "b2.npy"]  # [a1 a2] [a4] [b1 b2]
+    assert "4 of 6 sample(s) failed: a1.png, a3.png, a4.png, b1.png" in capsys.readouterr().err
 
 
 def test_infer_scores_against_gt_says_what_its_time_includes_and_counts_what_it_wrote(setup, tmp_path, capsys):
