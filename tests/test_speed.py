@@ -185,3 +185,16 @@ def test_dc_parts_are_each_timed(tmp_path):
     assert {f"torch {lay} {n}" for lay in ("nchw", "channels_last") for n in (*names, "D forward+backward")} <= set(parts)
     assert all(v > 0 for v in parts.values()) and len(parts) == 13
 
+
+
+def test_batching_times_the_pipeline_and_the_artefact_per_image(tmp_path, capsys):
+    from speed.batching import main as batching_main
+
+    out = tmp_path / "batching.json"
+    assert batching_main(["--unet", "tiny", "--size", "32x32", "--batch-sizes", "1,3", "--repeats", "1",
+                          "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["system"], r["batch"]) for r in rows] == [("Pipeline", 1), ("Pipeline", 3), ("exported", 1), ("exported", 3)]
+    assert all(r["s_per_image"] > 0 for r in rows) and rows[0]["ratio_to_first"] == rows[2]["ratio_to_first"] == 1.0
+    assert "| exported | 3 |" in capsys.readouterr().out
+    assert batching_main(["--batch-sizes", "0,2"]) == 2
