@@ -63,6 +63,7 @@ class EvalRequest:
     progress: bool = True
     sampling: tuple | None = None  # marigold-*: (steps, ensemble, seed[, ensembling])
     shard: tuple[int, int] | None = None  # (I, N): every N-th image from I, of those --limit leaves; None: all
+    batch_size: int = 1  # consecutive images of one size per call, where the method batches (ssd, e2e-ls)
 
 
 @dataclasses.dataclass
@@ -255,7 +256,38 @@ def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, pr
         error = ""
     except ValueError as e:  # e.g. ssd_jax.pipeline.InputError: too few points
         pred, error = None, f"{type(e).__name__}: {e}"
-    latency = time.perf_counter() - t0
+    return figures(pred, error, time.perf_counter() - t0, gt, protocol)
+
+
+def evaluate_batch(method, items: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]], protocol: Protocol | None = None,
+                   pad_to: int | None = None) -> list[dict]:
+    """``items`` of one image size, ``(name, rgb, sparse, gt)``: each prepared (one that fails is
+    recorded, with its preparation's time), the rest predicted in one call (``pad_to``: padded to
+    that batch size) and scored as :func:`evaluate_one` scores. Their latency is the batch's time,
+    preparations included, over its size."""
+    out: list[dict | None] = [None] * len(items)
+    prepared, spent = [], 0.0
+    for i, (name, rgb, sparse, gt) in enumerate(items):
+        t0 = time.perf_counter()
+        try:
+            prepared.append((i, method.prepare(rgb, sparse, label=name)))
+            spent += time.perf_counter() - t0
+        except ValueError as e:  # e.g. too few points
+            out[i] = figures(None, f"{type(e).__name__}: {e}", time.perf_counter() - t0, gt, protocol)
+    if prepared:
+        t0 = time.perf_counter()
+        try:
+            preds, error = method.run([p for _, p in prepared], pad_to), ""
+        except ValueError as e:  # e.g. the batch's forward does not fit in memory
+            preds, error = [None] * len(prepared), f"{type(e).__name__}: {e}"
+        latency = (time.perf_counter() - t0 + spent) / len(prepared)
+        for (i, _), pred in zip(prepared, preds):
+            out[i] = figures(pred, error, latency, items[i][3], protocol)
+    return out
+
+
+def figures(pred: np.ndarray | None, error: str, latency: float, gt: np.ndarray, protocol: Protocol | None) -> dict:
+    """A prediction (None: it failed, for ``error``) mapped onto the GT grid and scored: a row's figures."""
     if pred is not None and protocol is not None:
         try:
             pred = protocol.to_gt_grid(pred)
@@ -275,13 +307,14 @@ def evaluate_one(method, rgb: np.ndarray, sparse: np.ndarray, gt: np.ndarray, pr
 
 
 def write_outputs(out: Path, config: dict, rows: list[dict], total: int, shard: dict | None = None,
-                  compiled: int = 1) -> dict:
+                  compiled: int = 1, batch_size: int | list[int] = 1) -> dict:
     """``summary.json``, ``table.md`` and, for a sweep, ``sweep.png`` from the rows of the run's
     images (``total``: how many rows a complete run has). ``shard``: a shard's record (its
     summary's ``shard``; its tables say which shard). ``compiled``: the rows per setting whose
-    call compiled (a merge's: one per shard), left out of the mean time."""
+    call compiled (a merge's: one per shard), left out of the mean time with their batches'.
+    ``batch_size``: the images per call the times are of (a merge of shards that differ: theirs)."""
     settings = summarize(rows, compiled)
-    summary = {**config, "complete": len(rows) >= total,
+    summary = {**config, "batch_size": batch_size, "complete": len(rows) >= total,
                "settings": {s: settings[s] for s in setting_order(settings)}}
     if shard:
         summary["shard"] = shard
@@ -309,41 +342,76 @@ def shard_record(run: Run, rows: list[dict]) -> dict | None:
             "settings": list(run.request.settings), "names": run.names}
 
 
+def batch_size(req: EvalRequest) -> int:
+    """Images per call: ``--batch-size`` where the method's forward takes a batch (ssd, e2e-ls), else 1."""
+    from ssd_jax import methods
+
+    return req.batch_size if req.method in methods.names() and methods.get(req.method).batches else 1
+
+
 def score(run: Run, method, rows: list[dict], done: set, todo: list[str]) -> None:
-    """Score each pending (image, setting), appending a row to ``results.csv`` (and ``rows``) as it goes."""
+    """Score each pending (image, setting), appending a row to ``results.csv`` (and ``rows``) as it
+    goes; with a batch size above 1, up to that many consecutive images of one size per call."""
     req, protocol = run.request, run.protocol
     writer = RowWriter(req.out / "results.csv", rows)
     bar = tqdm(total=len(run.wanted), initial=len(done & run.wanted), desc=f"{run.config['method']} on "
                f"{run.evalset.dataset}", unit="img", disable=not req.progress)
+    size, full = batch_size(req), set()  # full: the image sizes a whole batch ran at
+
+    def write(row: dict) -> None:
+        writer.write(row)
+        rows.append(row)
+        bar.update(1)
+
+    def unreadable(n: str, e: LayoutError) -> None:  # one unreadable sample: recorded, and the rest go on
+        log.warning("%s", e)
+        for setting in req.settings:
+            if (setting, n) not in done:
+                write({"setting": setting, "name": n, "num_points": 0, "mae": float("nan"), "rmse": float("nan"),
+                       "n_pixels": 0, "latency_s": float("nan"), "error": f"{UNREADABLE}{e}"})
+
     try:
-        for n in todo:
-            try:
-                s = run.evalset.load(n)
-            except LayoutError as e:  # one unreadable sample: recorded, and the rest go on
-                log.warning("%s", e)
-                for setting in req.settings:
-                    if (setting, n) not in done:
-                        row = {"setting": setting, "name": n, "num_points": 0, "mae": float("nan"),
-                               "rmse": float("nan"), "n_pixels": 0, "latency_s": float("nan"),
-                               "error": f"{UNREADABLE}{e}"}
-                        writer.write(row)
-                        rows.append(row)
-                        bar.update(1)
-                continue
+        for chunk in _chunks(run, todo, size, unreadable):
+            hw = chunk[0][1].rgb.shape[:2]
             for setting in req.settings:
-                if (setting, n) in done:
-                    continue
-                sparse = (s.sparse if setting == STORED else
-                          protocol.points_to_image(sparse_from_gt(s.gt, int(setting), SEED), s.rgb.shape[:2]))
-                row = {"setting": setting, "name": n, "num_points": int((sparse > 0).sum()),
-                       **evaluate_one(method, s.rgb, sparse, s.gt, protocol)}
-                writer.write(row)
-                rows.append(row)
-                bar.update(1)
-                bar.set_postfix(mae=f"{row['mae']:.3f}")
+                items = []
+                for n, s in chunk:
+                    if (setting, n) not in done:
+                        sparse = (s.sparse if setting == STORED else
+                                  protocol.points_to_image(sparse_from_gt(s.gt, int(setting), SEED), s.rgb.shape[:2]))
+                        items.append((n, s.rgb, sparse, s.gt))
+                if size == 1:
+                    results = [evaluate_one(method, rgb, sparse, gt, protocol) for _, rgb, sparse, gt in items]
+                else:  # a whole batch's forward serves a short one too: one less to compile
+                    results = evaluate_batch(method, items, protocol, size if len(chunk) == size or hw in full else None)
+                    full.update([hw] if len(chunk) == size else [])
+                for (n, _, sparse, _), result in zip(items, results):
+                    write({"setting": setting, "name": n, "num_points": int((sparse > 0).sum()), **result})
+                    bar.set_postfix(mae=f"{result['mae']:.3f}")
     finally:
         bar.close()
         writer.close()
+
+
+def _chunks(run: Run, todo: list[str], size: int, unreadable):
+    """Up to ``size`` consecutive loaded images of one size at a time, ``[(name, sample)]``; an
+    unreadable one goes to ``unreadable(name, error)`` and is skipped."""
+    chunk: list = []
+    for n in todo:
+        try:
+            s = run.evalset.load(n)
+        except LayoutError as e:
+            unreadable(n, e)
+            continue
+        if chunk and chunk[0][1].rgb.shape[:2] != s.rgb.shape[:2]:
+            yield chunk
+            chunk = []
+        chunk.append((n, s))
+        if len(chunk) == size:
+            yield chunk
+            chunk = []
+    if chunk:
+        yield chunk
 
 
 def report(out: Path, summary: dict) -> None:
@@ -372,11 +440,13 @@ def run(req: EvalRequest) -> dict:
     r = open_run(req)
     check_resumable(r)
     rows, done, todo = pending(r)
+    if batch_size(req) < req.batch_size:
+        log.warning("%s runs its images one at a time: --batch-size %d is not used", req.method, req.batch_size)
     if todo:
         method = load_method(r)
         record_run(r)
         score(r, method, rows, done, todo)
     rows = [x for x in rows if (x["setting"], x["name"]) in r.wanted]
-    summary = write_outputs(req.out, r.config, rows, len(r.wanted), shard_record(r, rows))
+    summary = write_outputs(req.out, r.config, rows, len(r.wanted), shard_record(r, rows), batch_size=batch_size(req))
     report(req.out, summary)
     return summary

@@ -1,4 +1,7 @@
-"""What ``eval.run`` can evaluate: ``method(rgb [H, W, 3] uint8, sparse [H, W] metres) -> [H, W] metres``."""
+"""What ``eval.run`` can evaluate: ``method(rgb [H, W, 3] uint8, sparse [H, W] metres) -> [H, W] metres``.
+
+A method whose ``batches`` is true also runs images of one size together: ``prepare`` each (a bad
+one raises ``ValueError``), then ``run`` the prepared ones in one forward."""
 
 from __future__ import annotations
 
@@ -11,6 +14,8 @@ from ssd_jax.depth.interpolation import barycentric_interpolate
 
 class Interpolation:
     """Barycentric interpolation inside the Delaunay triangulation of the points, 0 outside the hull."""
+
+    batches = False
 
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
         return barycentric_interpolate(sparse, strict=True)  # degenerate: not evaluated, as SSD's too-few-points
@@ -36,3 +41,17 @@ class SSD:
 
     def __call__(self, rgb: np.ndarray, sparse: np.ndarray) -> np.ndarray:
         return self.pipeline(rgb, sparse, processing_hw=self.processing_hw)
+
+    @property
+    def batches(self) -> bool:
+        """Whether its forward runs a batch at once (``ssd``, ``e2e-ls``); the others run one by one."""
+        return self.pipeline.runner.batches
+
+    def prepare(self, rgb: np.ndarray, sparse: np.ndarray, label: str | None = None):
+        """One image's host work (``ssd_jax.pipeline.Prepared``); ``InputError`` for a bad one."""
+        return self.pipeline.prepare(rgb, sparse, processing_hw=self.processing_hw, label=label)
+
+    def run(self, prepared: list, pad_to: int | None = None) -> list[np.ndarray]:
+        """Prepared images of one size -> their depths ``[H, W]`` metres, in one forward
+        (``pad_to``: padded to that batch size, to reuse its compiled forward)."""
+        return [p.depth for p in self.pipeline.run(prepared, pad_to)]

@@ -194,7 +194,8 @@ def summarize(rows: list[dict], compiled: int = 1) -> dict:
     """Per setting: MAE and RMSE averaged over images (Marigold-DC's convention: the reported RMSE is a
     mean of per-image RMSEs) and pooled over all valid pixels; images with no valid GT or a failed
     prediction are counted and named, not silently dropped. ``compiled``: the first rows per setting
-    whose call compiled (a merge of N shards: N), timed apart from the mean (``latency_first_s``: their mean)."""
+    whose call compiled (a merge of N shards: N), timed apart from the mean (``latency_first_s``: their
+    mean), with the rows of their batches (``eval.run --batch-size``: a batch's rows share its time)."""
     out = {}
     for setting in dict.fromkeys(r["setting"] for r in rows):
         rs = [r for r in rows if r["setting"] == setting]
@@ -202,6 +203,8 @@ def summarize(rows: list[dict], compiled: int = 1) -> dict:
         ok = [r for r, g in zip(rs, good) if g]
         n_pix = sum(r["n_pixels"] for r in ok)
         lat = [r["latency_s"] for r in rs if math.isfinite(r["latency_s"])]
+        first = set(lat[:compiled])
+        later = [x for x in lat if x not in first]
         out[setting] = {
             "images": len(rs), "evaluated": len(ok),
             "not_evaluated": {r["name"]: r["error"] or "no valid GT pixel or non-finite prediction"
@@ -213,8 +216,8 @@ def summarize(rows: list[dict], compiled: int = 1) -> dict:
             "pooled_rmse": math.sqrt(sum(r["rmse"] ** 2 * r["n_pixels"] for r in ok) / n_pix) if n_pix else float("nan"),
             # The paper's runtime (Table 3) is the mean time per image; the first call, which compiles,
             # is reported apart.
-            "latency_mean_s": float(np.mean(lat[compiled:] or lat)) if lat else float("nan"),
-            "latency_median_s": float(np.median(lat[compiled:] or lat)) if lat else float("nan"),
+            "latency_mean_s": float(np.mean(later or lat)) if lat else float("nan"),
+            "latency_median_s": float(np.median(later or lat)) if lat else float("nan"),
             "latency_first_s": (lat[0] if compiled == 1 else float(np.mean(lat[:compiled]))) if lat else float("nan"),
         }
     return out

@@ -17,6 +17,10 @@ protocol: downscaled and cropped to 304x228) and the processing size, unless the
 the resolution it was trained at (``train.run``'s demo export: 64), which is then used;
 ``--processing-resolution`` overrides both. Time per image: the mean over the
 images after the first call, which compiles and is reported apart.
+``--batch-size N`` (ssd, e2e-ls) runs up to N consecutive images of one size per call, with the
+same results within float32 rounding; an image's time is then its batch's over the batch's size
+(the first batch's images are the first call's), the summary records N, and a run resumes at any
+batch size.
 ``--num-points`` re-samples the condition from valid GT at each count (seed 2024) instead of using
 the prepared sparse maps. Writes into ``--out``: ``results.csv`` (one row per image and setting,
 appended as it goes: running the same command again resumes), ``summary.json``, ``table.md``
@@ -93,6 +97,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "writes it (only --out and --force go with it)")
     ap.add_argument("--force", action="store_true",
                     help="with --merge: replace the results in an --out that eval.run --merge did not write")
+    ap.add_argument("--batch-size", type=int, default=1, metavar="N",
+                    help="ssd, e2e-ls: run up to N consecutive images of one size per call (the other methods run "
+                         "one at a time); the results are the same, each image's time is its batch's over its size, "
+                         "and a run resumes at any batch size (default: %(default)s)")
     ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"],
                     help="compute dtype of the checkpoint (default: %(default)s)")
     ap.add_argument("--name", help="method name in the tables (default: what ran, e.g. 'Marigold-SSD (demo/export)' or "
@@ -120,13 +128,15 @@ def main(argv=None, *, restart_for_cpu: bool = False) -> int:
             ap.error("--method interpolation takes no --checkpoint")
     elif args.checkpoint is None:
         ap.error(f"--method {args.method} needs --checkpoint")
+    if args.batch_size < 1:
+        ap.error(f"--batch-size takes a number of images >= 1, got {args.batch_size}")
     if args.limit is not None and args.limit < 1:
         ap.error(f"--limit takes a number of images >= 1, got {args.limit} (leave it out for all)")
     multistep = args.method in methods.names() and methods.get(args.method).multistep
     sampling = (args.steps, args.ensemble, args.seed, args.ensembling) if multistep else None
     req = EvalRequest(args.data, args.out, args.method, args.checkpoint, args.processing_resolution,
                       tuple(parse_points(args.num_points)), args.limit, args.dtype, args.name, not args.no_progress,
-                      sampling, args.shard)
+                      sampling, args.shard, args.batch_size)
     try:
         check_apart({"--out": args.out}, {"--data": args.data, "--checkpoint": args.checkpoint}, EvalError)
         if restart_for_cpu:

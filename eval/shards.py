@@ -38,6 +38,7 @@ class Shard:
     folder: Path
     config: dict  # its run.json
     record: dict  # its summary's "shard": index, count, expected, scored, total, settings, names
+    batch_size: int = 1  # its summary's: the images per call its times are of
 
     @property
     def label(self) -> str:
@@ -57,7 +58,8 @@ def read_shard(folder: Path) -> Shard:
             raise EvalError(f"{folder} has no {name}: not an eval.run --shard folder, or its run has not finished "
                             "(rerun its command)")
     config = read_json_object(folder / "run.json", EvalError)
-    record = read_json_object(folder / "summary.json", EvalError).get("shard")
+    summary = read_json_object(folder / "summary.json", EvalError)
+    record, batch = summary.get("shard"), summary.get("batch_size", 1)
     if config.get("shard") is None:
         raise EvalError(f"{folder} holds a run of all images (no --shard): nothing to merge")
     fields = ("index", "count", "expected", "scored", "total")
@@ -68,7 +70,7 @@ def read_shard(folder: Path) -> Shard:
             record["expected"] != len(range(record["index"], record["total"], record["count"])):
         raise EvalError(f"{folder / 'summary.json'}: its 'shard' record is not one eval.run --shard writes for its "
                         "run.json (rerun the shard's command)")
-    return Shard(folder, config, record)
+    return Shard(folder, config, record, batch if _is_int(batch) and batch >= 1 else 1)
 
 
 def check_shards(shards: list[Shard]) -> None:
@@ -158,7 +160,9 @@ def merge(folders: list[Path], out: Path, force: bool = False) -> dict:
     (out / "sweep.png").unlink(missing_ok=True)  # a sweep's merge writes it again
     _write_atomic(out / "run.json", json.dumps(config, indent=2))
     RowWriter(out / "results.csv", rows).close()
-    summary = write_outputs(out, config, rows, len(rows), compiled=count)
+    sizes = [s.batch_size for s in shards]
+    summary = write_outputs(out, config, rows, len(rows), compiled=count,
+                            batch_size=sizes[0] if len(set(sizes)) == 1 else sizes)
     report(out, summary)
     print(f"merged {count} shards ({', '.join(str(s.folder) for s in shards)}) into {out}")
     return summary

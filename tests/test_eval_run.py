@@ -44,6 +44,14 @@ def test_summary_averages_per_image_and_reports_empty_gt():
     assert s["pooled_mae"] == pytest.approx((10 + 90) / 40)
     assert s["pooled_rmse"] == pytest.approx(math.sqrt((4 * 10 + 16 * 30) / 40))
     assert s["latency_first_s"] == 0.5 and s["latency_median_s"] == pytest.approx(0.1)
+    # A batch's rows share its time: the first batch is the first call, left out of the mean; a
+    # merge of 2 shards (compiled=2) leaves out each shard's first batch, interleaved.
+    timed = [{**rows[0], "name": str(i), "latency_s": t} for i, t in enumerate([0.5, 0.5, 0.1, 0.2])]
+    s = summarize(timed)["stored"]
+    assert s["latency_first_s"] == 0.5 and s["latency_mean_s"] == pytest.approx(0.15)
+    timed = [{**rows[0], "name": str(i), "latency_s": t} for i, t in enumerate([0.5, 0.7, 0.5, 0.7, 0.1])]
+    s = summarize(timed, compiled=2)["stored"]
+    assert s["latency_first_s"] == pytest.approx(0.6) and s["latency_mean_s"] == pytest.approx(0.1)
 
 
 def test_interpolation_reproduces_a_plane_inside_the_hull_and_zero_outside():
@@ -147,6 +155,53 @@ def test_eval_run_resumes_after_interruption(setup, tmp_path):
     # A different run into the same folder is refused, results kept.
     assert run_main(["--data", str(d / "data"), "--method", "interpolation", "--out", str(out), "--no-progress"]) == 2
     assert len(_rows(out / "results.csv")) == 8
+
+
+def test_eval_run_in_batches_scores_as_one_by_one_and_resumes_at_any_batch_size(setup, tmp_path, capsys, caplog):
+    """--batch-size 2 on 4 images of one size, the second with no points: its error row as one by
+    one, the others' figures within float32 rounding (measured: 6e-7), a batch's rows sharing its
+    time; the summary records the batch size, and a run resumes at another batch size."""
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(setup / "data", data)
+    names = sorted(p.stem for p in (data / "gt").glob("*.npy"))
+    np.save(data / "sparse" / f"{names[1]}.npy", np.zeros((48, 64), np.float32))
+    common = ["--data", str(data), "--checkpoint", str(setup / "ckpt"), "--processing-resolution", "64", "--no-progress"]
+    assert run_main([*common, "--out", str(tmp_path / "one")]) == 1
+    assert run_main([*common, "--out", str(tmp_path / "two"), "--batch-size", "2"]) == 1
+    one, two = _rows(tmp_path / "one" / "results.csv"), _rows(tmp_path / "two" / "results.csv")
+    assert [r["name"] for r in two] == names and [r["error"] for r in two] == [r["error"] for r in one]
+    assert "valid point" in two[1]["error"] and two[1]["mae"] == "nan"
+    for a, b in zip(one, two):
+        if a["error"]:
+            continue
+        assert a["num_points"] == b["num_points"] and a["n_pixels"] == b["n_pixels"]
+        for k in ("mae", "rmse"):
+            assert float(b[k]) == pytest.approx(float(a[k]), rel=1e-5, abs=0), (b["name"], k)
+    assert two[2]["latency_s"] == two[3]["latency_s"] != two[0]["latency_s"]  # [0 (1 alone)] [2 3]
+    summary = json.loads((tmp_path / "two" / "summary.json").read_text())
+    assert summary["batch_size"] == 2 and json.loads((tmp_path / "one" / "summary.json").read_text())["batch_size"] == 1
+    assert "batch_size" not in json.loads((tmp_path / "two" / "run.json").read_text())
+    st = summary["settings"]["stored"]
+    assert st["evaluated"] == 3 and st["latency_first_s"] == pytest.approx(float(two[0]["latency_s"]))
+    # An interrupted batched run, resumed one by one: the kept rows stay, the rest as before.
+    lines = (tmp_path / "two" / "results.csv").read_text().splitlines(keepends=True)
+    (tmp_path / "two" / "results.csv").write_text("".join(lines[:3]) + lines[3][:12])
+    assert run_main([*common, "--out", str(tmp_path / "two")]) == 1
+    again = _rows(tmp_path / "two" / "results.csv")
+    assert again[:2] == two[:2] and [r["name"] for r in again] == names
+    assert float(again[3]["mae"]) == pytest.approx(float(two[3]["mae"]), rel=1e-5, abs=0)
+    assert json.loads((tmp_path / "two" / "summary.json").read_text())["batch_size"] == 1
+    # The baselines that do not batch run one by one, and say so.
+    assert run_main(["--data", str(data), "--method", "interpolation", "--out", str(tmp_path / "i"), "--no-progress",
+                     "--batch-size", "4"]) == 1
+    assert "interpolation runs its images one at a time: --batch-size 4 is not used" in caplog.text
+    capsys.readouterr()
+    assert json.loads((tmp_path / "i" / "summary.json").read_text())["batch_size"] == 1
+    with pytest.raises(SystemExit) as e:
+        run_main([*common, "--out", str(tmp_path / "zero"), "--batch-size", "0"])
+    assert e.value.code == 2 and "--batch-size takes a number of images >= 1, got 0" in capsys.readouterr().err
 
 
 def test_eval_run_records_images_without_gt_and_bad_input(setup, tmp_path, capsys):
