@@ -277,12 +277,24 @@ def evaluate_batch(method, items: list[tuple[str, np.ndarray, np.ndarray, np.nda
     if prepared:
         t0 = time.perf_counter()
         try:
-            preds, error = method.run([p for _, p in prepared], pad_to), ""
-        except ValueError as e:  # e.g. the batch's forward does not fit in memory
-            preds, error = [None] * len(prepared), f"{type(e).__name__}: {e}"
+            preds = method.run([p for _, p in prepared], pad_to)
+        except ValueError as e:  # e.g. the batch's forward does not fit in memory: each image alone
+            if len(prepared) == 1 and not pad_to:
+                out[prepared[0][0]] = figures(None, f"{type(e).__name__}: {e}", time.perf_counter() - t0 + spent,
+                                              items[prepared[0][0]][3], protocol)
+                return out
+            log.warning("a batch of %d did not run (%s); its images run one at a time", max(len(prepared), pad_to or 0), e)
+            for i, p in prepared:
+                t0 = time.perf_counter()
+                try:
+                    pred, error = method.run([p])[0], ""
+                except ValueError as e:
+                    pred, error = None, f"{type(e).__name__}: {e}"
+                out[i] = figures(pred, error, time.perf_counter() - t0, items[i][3], protocol)
+            return out
         latency = (time.perf_counter() - t0 + spent) / len(prepared)
         for (i, _), pred in zip(prepared, preds):
-            out[i] = figures(pred, error, latency, items[i][3], protocol)
+            out[i] = figures(pred, "", latency, items[i][3], protocol)
     return out
 
 

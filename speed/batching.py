@@ -41,6 +41,7 @@ def samples(b: int, h: int, w: int, seed: int = 0, density: float = 0.01) -> tup
 
 def run(size: tuple[int, int], batch_sizes: list[int], dtype: str, repeats: int, unet: str) -> dict:
     import jax
+    from jax import export as jax_export
 
     from ssd_jax import export, serving
     from ssd_jax.checkpoint import save_checkpoint
@@ -52,7 +53,7 @@ def run(size: tuple[int, int], batch_sizes: list[int], dtype: str, repeats: int,
     compile_cache.enable()
     h, w = size
     resolution = max(h, w)  # the image's own size: no resize, as the timing harness's forward
-    platform = {"gpu": "cuda"}.get(jax.default_backend(), jax.default_backend())
+    platform = jax_export.default_export_platform()
     with tempfile.TemporaryDirectory() as tmp:
         params, config = late_fusion_params(unet)
         ckpt = save_checkpoint(Path(tmp) / "ckpt", params, config, decoder_is_vae=False)

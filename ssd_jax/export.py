@@ -47,6 +47,8 @@ def weight_names(params: Mapping) -> tuple[list[str], list[np.ndarray]]:
 
     leaves = jax.tree_util.tree_leaves_with_path(params)
     names = ["/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in path) for path, _ in leaves]
+    if len(set(names)) != len(names):  # a key holding "/" would make two names one
+        raise ExportError("the params' names are not unique once joined with '/'")
     return names, [np.asarray(a, np.float32) for _, a in leaves]
 
 
@@ -112,7 +114,8 @@ def export(checkpoint: str | Path, hw: tuple[int, int], platforms: tuple[str, ..
     params, config, meta = read_checkpoint(checkpoint)
     if processing_resolution is None:
         processing_resolution = recorded_resolution(meta, checkpoint) or DEFAULT_PROCESSING_RESOLUTION
-    conv_algorithm = "auto" if tuple(platforms) == ("cpu",) else "direct"
+    # "auto" rewrites convolutions only when tracing on a CPU (ssd_jax.ops.conv_dispatch): recorded as traced
+    conv_algorithm = "auto" if tuple(platforms) == ("cpu",) and jax.default_backend() == "cpu" else "direct"
     names, arrays = weight_names(params)
     forward, size, psize = build_forward(config, jax.tree_util.tree_structure(params), hw, processing_resolution, dtype,
                                          conv_algorithm)
@@ -214,17 +217,22 @@ def main(argv=None) -> int:
     if out == ckpt or ckpt in out.parents or out in ckpt.parents:
         print(f"error: --out {args.out} overlaps the checkpoint {args.checkpoint}; choose another folder", file=sys.stderr)
         return 2
-    if out.exists() and not out.is_dir():
-        print(f"error: --out {args.out} is a file; give a folder", file=sys.stderr)
-        return 2
-    if out.exists() and any(out.iterdir()) and not args.force:
-        print(f"error: {args.out} exists and is not empty; pass --force to replace the artefact's files in it",
-              file=sys.stderr)
-        return 2
     from .checkpoint import CheckpointError
     from .configs import ConfigError
     from .runtime import compile_cache
     from .runtime.errors import os_error_line
+
+    try:
+        if out.exists() and not out.is_dir():
+            print(f"error: --out {args.out} is a file; give a folder", file=sys.stderr)
+            return 2
+        if out.exists() and any(out.iterdir()) and not args.force:
+            print(f"error: {args.out} exists and is not empty; pass --force to replace the artefact's files in it",
+                  file=sys.stderr)
+            return 2
+    except OSError as e:  # a folder that cannot be searched or listed
+        print(f"error: {os_error_line(e)}", file=sys.stderr)
+        return 2
 
     compile_cache.enable()
     try:

@@ -32,7 +32,10 @@ class ArtefactError(ValueError):
 def read_safetensors(path: Path) -> dict[str, np.ndarray]:
     """``{name: array}`` of a safetensors file (an 8-byte little-endian header length, a JSON
     header of dtypes, shapes and byte offsets, then the data), read with numpy alone."""
-    data = memoryview(path.read_bytes())
+    try:
+        data = memoryview(path.read_bytes())
+    except OSError as e:
+        raise ArtefactError(f"{path} cannot be read ({e.strerror or e})") from None
     try:
         (n,) = struct.unpack("<Q", data[:8])
         header = json.loads(bytes(data[8:8 + n]))
@@ -53,10 +56,10 @@ def read_safetensors(path: Path) -> dict[str, np.ndarray]:
 
 
 def _platform() -> str:
-    import jax
+    """This machine's platform as jax.export names it (``cpu``, ``cuda``, ``rocm``, ``tpu``)."""
+    from jax import export as jax_export
 
-    backend = jax.default_backend()
-    return {"gpu": "cuda"}.get(backend, backend)
+    return jax_export.default_export_platform()
 
 
 def _deserialize(path: Path, info: dict):
@@ -86,8 +89,8 @@ class Forward:
         import jax
 
         self.folder, self.info, self.exported = folder, info, exported
-        self.platforms = tuple(info["platforms"])
-        self.input_size = (int(info["input_size"]["height"]), int(info["input_size"]["width"]))
+        self.platforms = tuple(exported.platforms)
+        self.input_size = tuple(int(d) for d in exported.in_avals[-2].shape[1:3])  # the images' [B, H, W, 3]
         self.min_points = int(info.get("min_points", 2))
         self._weights = [jax.device_put(w) for w in weights]
         self._call = jax.jit(exported.call)
@@ -111,6 +114,8 @@ class Forward:
         if sparse.shape != images.shape[:3] or not np.issubdtype(sparse.dtype, np.number):
             raise ArtefactError(f"sparse must be numbers [B, {h}, {w}] metres as the images; got {sparse.dtype} "
                                 f"{list(sparse.shape)}")
+        if len(images) == 0:
+            raise ArtefactError("the batch is empty: no images")
         sparse = sparse.astype(np.float32)
         counts = (np.isfinite(sparse) & (sparse > 0)).reshape(len(sparse), -1).sum(1)
         few = np.nonzero(counts < self.min_points)[0]
@@ -137,16 +142,20 @@ def load(folder: str | Path) -> Forward:
         raise ArtefactError(f"{paths[INFO_FILE]} is not readable JSON ({e})") from None
     if not isinstance(info, dict) or info.get("format") != FORMAT:
         raise ArtefactError(f"{paths[INFO_FILE]} is not an ssd-jax artefact's record")
+    if not isinstance(info.get("platforms"), list) or not isinstance(info.get("weights"), list):
+        raise ArtefactError(f"{paths[INFO_FILE]} lacks the artefact's platforms or weight names")
     if info.get("version") != VERSION:
         raise ArtefactError(f"{paths[INFO_FILE]} is version {info.get('version')} of the artefact; this ssd-jax reads "
                             f"version {VERSION}")
     here = _platform()
-    if here not in info.get("platforms", []):
-        raise ArtefactError(f"{folder} was lowered for {', '.join(info.get('platforms', [])) or 'no platform'}, not for "
+    if here not in info["platforms"]:
+        raise ArtefactError(f"{folder} was lowered for {', '.join(info['platforms']) or 'no platform'}, not for "
                             f"this machine's {here}: export it with --platforms {here}")
     exported = _deserialize(paths[FORWARD_FILE], info)
     stored = read_safetensors(paths[WEIGHTS_FILE])
-    names = info.get("weights", [])
+    names = info["weights"]
+    if len(exported.in_avals) < 3 or len(exported.in_avals[-2].shape) != 4:
+        raise ArtefactError(f"{paths[FORWARD_FILE]} is not an ssd-jax forward (weights, images, sparse)")
     absent = [n for n in names if n not in stored]
     if absent or len(names) != len(exported.in_avals) - 2:
         raise ArtefactError(f"{paths[WEIGHTS_FILE]} does not hold the forward's weights "

@@ -423,3 +423,30 @@ def test_eval_run_takes_an_early_fusion_checkpoint_and_names_its_variant(setup, 
     assert summary["variant"] == "frozen_vae_interpolated"
     st = summary["settings"]["stored"]
     assert st["evaluated"] == 2 and st["mae"] > 0
+
+
+def test_a_batch_that_does_not_run_scores_its_images_one_at_a_time():
+    from eval.benchmark import evaluate_batch
+
+    class TooBig:  # a method whose forward for a batch of more than one does not fit
+        batches = True
+
+        def prepare(self, rgb, sparse, label=None):
+            if (sparse > 0).sum() < 2:
+                raise ValueError("sparse depth has 0 valid point(s)")
+            return sparse
+
+        def run(self, samples, pad_to=None):
+            if max(len(samples), pad_to or 0) > 1:
+                raise ValueError("the forward for a batch of 2 needs 9.0 GiB beyond the weights")
+            return [np.where(samples[0] > 0, samples[0], 2.0)]
+
+    gt = np.full((4, 4), 2.0, np.float32)
+    sparse = np.zeros((4, 4), np.float32)
+    sparse[0, :2] = 2.0
+    items = [("a", None, sparse, gt), ("b", None, np.zeros_like(sparse), gt), ("c", None, sparse, gt)]
+    rows = evaluate_batch(TooBig(), items, pad_to=4)
+    assert [r["error"] for r in rows] == ["", "ValueError: sparse depth has 0 valid point(s)", ""]
+    assert rows[0]["mae"] == rows[2]["mae"] == 0.0 and np.isnan(rows[1]["mae"])
+    alone = evaluate_batch(TooBig(), items[:1], pad_to=2)  # a short batch padded to a size that does not fit
+    assert alone[0]["error"] == "" and alone[0]["mae"] == 0.0

@@ -108,6 +108,8 @@ def test_bad_inputs_are_named(exported):
     few[1, 3, 4] = 2.0
     with pytest.raises(serving.ArtefactError, match="sample 1 has 1 valid point"):
         forward(images, few)
+    with pytest.raises(serving.ArtefactError, match="the batch is empty"):
+        forward(images[:0], sparse[:0])
     depth, relative, degenerate = forward.predict(images[0], sparse[0])  # one sample without its batch axis
     assert depth.shape == relative.shape == (H, W) and not degenerate and np.abs(relative).max() <= 1
 
@@ -130,6 +132,9 @@ def test_an_artefact_this_jax_cannot_run_is_refused_by_name(exported, tmp_path, 
     (art / "artefact.json").write_text(json.dumps({**info, "platforms": ["tpu"]}))
     with pytest.raises(serving.ArtefactError, match="lowered for tpu, not for this machine's cpu: export it with "
                                                     "--platforms cpu"):
+        serving.load(art)
+    (art / "artefact.json").write_text(json.dumps({k: v for k, v in info.items() if k != "weights"}))
+    with pytest.raises(serving.ArtefactError, match="lacks the artefact's platforms or weight names"):
         serving.load(art)
     (art / "weights.safetensors").unlink()
     with pytest.raises(serving.ArtefactError, match="weights.safetensors missing"):
