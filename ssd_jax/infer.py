@@ -405,10 +405,24 @@ def _run(args, pairs, inputs, sampling) -> int:
         t0 = time.perf_counter()
         try:
             predictions = pipe.run([prepared for _, prepared, _ in chunk], pad_to=pad_to)
-        except InputError as e:  # e.g. the batch's forward does not fit in memory
-            for (image, *_), _, _ in chunk:
-                print(f"error: {image}: {e}", file=sys.stderr)
-                failed.append(image.name)
+        except InputError as e:  # e.g. the batch's forward does not fit in memory: each sample alone
+            if len(chunk) == 1 and not pad_to:
+                print(f"error: {chunk[0][0][0]}: {e}", file=sys.stderr)
+                failed.append(chunk[0][0][0].name)
+                continue
+            print(f"warning: a batch of {max(len(chunk), pad_to or 0)} did not run ({e}); its samples run one at a "
+                  "time", file=sys.stderr)
+            for sample, prepared, read_s in chunk:
+                t0 = time.perf_counter()
+                try:
+                    (prediction,) = pipe.run([prepared])
+                except InputError as e:
+                    print(f"error: {sample[0]}: {e}", file=sys.stderr)
+                    failed.append(sample[0].name)
+                    continue
+                timing = f"{time.perf_counter() - t0 + read_s:.2f} s" + (", including compilation"
+                                                                         if pipe.last_call_compiled else "")
+                written += _save_sample(args, sample, prediction.depth, timing, failed, scores)
             continue
         seconds = (time.perf_counter() - t0 + sum(t for *_, t in chunk)) / len(chunk)  # with each one's reading
         timing = f"{seconds:.2f} s" + (f" per sample, batch of {len(chunk)}" if len(chunk) > 1 else "") + \

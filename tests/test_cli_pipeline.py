@@ -624,6 +624,18 @@ def test_infer_folder_mode_in_batches_gives_what_one_by_one_gives(setup, tmp_pat
     assert infer_main([*args, "--out", str(tmp_path / "nan"), "--batch-size", "2"]) == 1
     assert sorted(p.name for p in (tmp_path / "nan").iterdir()) == ["a2.npy", "b2.npy"]  # [a1 a2] [a4] [b1 b2]
     assert "4 of 6 sample(s) failed: a1.png, a3.png, a4.png, b1.png" in capsys.readouterr().err
+    # A batch whose forward does not fit (the Pipeline's InputError for B > 1): its samples run one at a time.
+    def too_big(self, samples, pad_to=None):
+        if max(len(samples), pad_to or 0) > 1:
+            raise InputError("the forward for a batch of 2 needs 9.0 GiB beyond the weights, and 1.0 GiB are free")
+        return real(self, samples, pad_to)
+
+    monkeypatch.setattr(Pipeline, "run", too_big)
+    assert infer_main([*args, "--out", str(tmp_path / "alone"), "--batch-size", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "warning: a batch of 2 did not run (the forward for a batch of 2 needs 9.0 GiB" in err
+    assert "1 of 6 sample(s) failed: a3.png" in err
+    assert sorted(p.name for p in (tmp_path / "alone").iterdir()) == sorted(n.replace(".png", ".npy") for n in lines)
 
 
 def test_infer_scores_against_gt_says_what_its_time_includes_and_counts_what_it_wrote(setup, tmp_path, capsys):
