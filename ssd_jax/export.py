@@ -54,10 +54,11 @@ def weight_names(params: Mapping) -> tuple[list[str], list[np.ndarray]]:
 
 def grid_indices(hw: tuple[int, int], size: tuple[int, int], padded_size: tuple[int, int]) -> np.ndarray:
     """``[H * W]`` int32: the flat index on the padded processing grid of the cell holding each
-    input pixel's centre (``ssd_jax.pipeline.sparse_to_grid``'s rule, computed the same way)."""
+    input pixel's centre (``ssd_jax.pipeline.sparse_to_grid``'s rule, :func:`~ssd_jax.pipeline.grid_cell`)."""
+    from .pipeline import grid_cell
+
     h, w = hw
-    py = np.minimum(((np.arange(h) + 0.5) * size[0] / h).astype(np.int64), size[0] - 1)
-    px = np.minimum(((np.arange(w) + 0.5) * size[1] / w).astype(np.int64), size[1] - 1)
+    py, px = grid_cell(np.arange(h), h, size[0]), grid_cell(np.arange(w), w, size[1])
     return (py[:, None] * padded_size[1] + px[None, :]).reshape(-1).astype(np.int32)
 
 

@@ -125,14 +125,19 @@ def prepare_sparse(sparse: Any, hw: tuple[int, int], min_points: int = 2) -> tup
     return np.where(valid, arr, 0.0).astype(np.float32), valid
 
 
+def grid_cell(index: np.ndarray, n: int, size: int) -> np.ndarray:
+    """Rows (or columns) ``index`` of an input ``n`` pixels long -> the row (column) of a processing
+    grid ``size`` long holding each one's pixel centre, int64."""
+    return np.minimum(((index + 0.5) * size / n).astype(np.int64), size - 1)
+
+
 def sparse_to_grid(sparse: np.ndarray, valid: np.ndarray, size: tuple[int, int],
                    padded_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Move each valid point to the processing grid cell holding its pixel centre; no blending:
     where several land in one cell the nearest (smallest depth) is kept. Zero-padded."""
     h, w = sparse.shape
     ys, xs = np.nonzero(valid)
-    py = np.minimum(((ys + 0.5) * size[0] / h).astype(np.int64), size[0] - 1)
-    px = np.minimum(((xs + 0.5) * size[1] / w).astype(np.int64), size[1] - 1)
+    py, px = grid_cell(ys, h, size[0]), grid_cell(xs, w, size[1])
     grid = np.full(padded_size, np.inf, np.float32)
     np.minimum.at(grid, (py, px), sparse[ys, xs])
     ok = np.isfinite(grid)
