@@ -76,6 +76,13 @@ class Processes:
             time.sleep(0.05)
         assert ready(), f"no {what}: " + " | ".join(self.out(i) + self.err(i) for i in range(len(self.procs)))
 
+    def kill_and_time(self, victim: int, survivor: int) -> tuple[int, float]:
+        """SIGKILL process ``victim``: ``survivor``'s exit code and how long after the kill it came."""
+        self.procs[victim].send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        code = self.procs[survivor].wait(timeout=3 * HEARTBEAT_S)
+        return code, time.monotonic() - killed
+
     def kill_all(self) -> None:
         for p in self.procs:
             if p.poll() is None:
@@ -195,10 +202,7 @@ def test_killed_and_stopped_runs_resume_exactly_in_one_process_or_two(reference,
     run = Processes(workdir, 2, tag="killed")
     try:
         run.wait_for(lambda: _saved(workdir, first + SAVE_EVERY), "a checkpoint after the resume")
-        run.procs[1].send_signal(signal.SIGKILL)
-        killed = time.monotonic()
-        code = run.procs[0].wait(timeout=3 * HEARTBEAT_S)
-        took = time.monotonic() - killed
+        code, took = run.kill_and_time(1, 0)
     finally:
         run.kill_all()
     err = run.err(0)
@@ -269,10 +273,7 @@ def test_a_killed_coordinator_stops_the_others_in_one_line(tmp_path):
     run = Processes(tmp_path / "w", 2, tag="coordinator")
     try:
         run.wait_for(lambda: "devices:" in run.err(0), "joined run")
-        run.procs[0].send_signal(signal.SIGKILL)
-        killed = time.monotonic()
-        code = run.procs[1].wait(timeout=3 * HEARTBEAT_S)
-        took = time.monotonic() - killed
+        code, took = run.kill_and_time(0, 1)
     finally:
         run.kill_all()
     err = run.err(1)
